@@ -1,0 +1,50 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule
+
+OBS_DIM, ACT_DIM = 3, 2
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+def make_critic(obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM, width: int = 32, steps: int = 10) -> DiffusionCritic:
+    return DiffusionCritic(DenoisingMLP(obs_dim, act_dim, (width, width)), NoiseSchedule(steps))
+
+
+def make_tanh_actor(obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM) -> ProbabilisticActor:
+    net = torch.nn.Sequential(MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=[32]), NormalParamExtractor())
+    return ProbabilisticActor(
+        TensorDictModule(net, ["observation"], ["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+        return_log_prob=True,
+    )
+
+
+def make_deterministic_actor(obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM) -> TensorDictModule:
+    net = torch.nn.Sequential(MLP(in_features=obs_dim, out_features=act_dim, num_cells=[32]), torch.nn.Tanh())
+    return TensorDictModule(net, ["observation"], ["action"])
+
+
+def make_batch(batch: int = 16, obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM, reward_key: str = "reward") -> TensorDict:
+    return TensorDict(
+        {
+            "observation": torch.randn(batch, obs_dim),
+            "action": torch.rand(batch, act_dim) * 2 - 1,
+            "next": {
+                "observation": torch.randn(batch, obs_dim),
+                reward_key: torch.randn(batch, 1),
+                "done": torch.zeros(batch, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
+            },
+        },
+        [batch],
+    )

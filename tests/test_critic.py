@@ -1,0 +1,92 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, ReturnNormalizer
+
+from .conftest import make_critic
+
+
+def test_shapes_and_forward():
+    critic = make_critic()
+    td = critic(TensorDict(observation=torch.randn(4, 5, 3), action=torch.randn(4, 5, 2), batch_size=[4, 5]))
+    assert td["return_sample"].shape == (4, 5, 1)
+    assert critic.sample(torch.randn(4, 3), torch.randn(4, 2), num_samples=6).shape == (6, 4, 1)
+    assert critic.denoising_loss(torch.randn(4, 3), torch.randn(4, 2), torch.randn(4, 1)).shape == (4,)
+
+
+def test_sample_is_differentiable_in_action():
+    critic = make_critic()
+    for p in critic.denoiser.body[-1].parameters():  # leave the zero initialisation: make Z depend on a
+        torch.nn.init.normal_(p, std=0.1)
+    action = torch.randn(4, 2, requires_grad=True)
+    critic.sample(torch.randn(4, 3), action, 3).sum().backward()
+    assert action.grad is not None and action.grad.abs().sum() > 0
+
+
+def test_untrained_critic_samples_standard_normal_around_running_mean():
+    critic = make_critic()
+    critic.normalizer.update_(torch.tensor([[90.0], [110.0]]))  # loc 100, scale 10
+    z = critic.sample(torch.randn(4000, 3), torch.randn(4000, 2))
+    assert z.mean().item() == pytest.approx(100, abs=1.0)
+    # DDPM's reverse variance beta-tilde is exact for a point mass, not for N(0, 1): with T = 10 the chain
+    # under-disperses a standard normal by ~20%. Never over-dispersed: that is what keeps bootstrapping stable.
+    assert 7.0 < z.std().item() < 10.0
+
+
+def test_normalizer_pools_batches_exactly_during_warm_up():
+    norm = ReturnNormalizer(momentum=0.01)
+    a, b = torch.randn(64, 1) * 3 + 7, torch.randn(64, 1) * 0.5 - 2
+    norm.update_(a)
+    norm.update_(b)
+    both = torch.cat([a, b])
+    torch.testing.assert_close(norm.loc, both.mean())
+    torch.testing.assert_close(norm.var, both.var(correction=0))
+    torch.testing.assert_close(norm.denormalize(norm.normalize(both)), both)
+
+
+def test_disabled_normalizer_is_identity():
+    norm = ReturnNormalizer(enabled=False)
+    norm.update_(torch.full((8, 1), 1000.0))
+    x = torch.randn(5)
+    assert torch.equal(norm.normalize(x), x) and torch.equal(norm.denormalize(x), x)
+
+
+def test_fits_bimodal_conditional_distribution_at_scale_500():
+    """Two modes 200 apart around ~500, each shifted by the state: a Gaussian critic puts ~45% of its
+    mass between the modes; the diffusion critic must put almost none there."""
+    critic = DiffusionCritic(DenoisingMLP(1, 1, (128, 128)), NoiseSchedule(10))
+    optimizer = torch.optim.Adam(critic.parameters(), 2e-3)
+
+    def draw(n):
+        s, a = torch.rand(n, 1) * 2 - 1, torch.rand(n, 1) * 2 - 1
+        mode = torch.randint(0, 2, (n, 1)).float() * 2 - 1
+        return s, a, 500 + 100 * mode + 20 * s + 5 * torch.randn(n, 1)
+
+    for _ in range(2000):
+        loss = critic.denoising_loss(*draw(256)).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        for s_value in (-0.5, 0.5):
+            z = critic.sample(torch.full((2000, 1), s_value), torch.rand(2000, 1) * 2 - 1)[0].squeeze(-1)
+            low, high = 400 + 20 * s_value, 600 + 20 * s_value
+            assert ((z - low).abs() < 30).float().mean() > 0.35
+            assert ((z - high).abs() < 30).float().mean() > 0.35
+            assert ((z > low + 40) & (z < high - 40)).float().mean() < 0.08
+            assert z.mean().item() == pytest.approx(500 + 20 * s_value, abs=25)
+
+
+def test_bad_shapes_name_the_problem():
+    critic = make_critic()
+    with pytest.raises(ValueError, match="observation_dim=3"):
+        critic.sample(torch.randn(4, 5), torch.randn(4, 2))
+    with pytest.raises(ValueError, match="action_dim=2"):
+        critic.sample(torch.randn(4, 3), torch.randn(4, 1))
+    with pytest.raises(ValueError, match="batch shape"):
+        critic.sample(torch.randn(4, 3), torch.randn(5, 2))
+    with pytest.raises(ValueError, match="target_return"):
+        critic.denoising_loss(torch.randn(4, 3), torch.randn(4, 2), torch.randn(4))
+    with pytest.raises(ValueError, match="num_samples"):
+        critic.sample(torch.randn(4, 3), torch.randn(4, 2), num_samples=0)

@@ -1,0 +1,258 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.modules import DiffusionActor
+from torchrl.objectives import SoftUpdate
+
+from torchrl_vdrl import VDRLLoss
+
+from .conftest import ACT_DIM, OBS_DIM, make_batch, make_critic, make_deterministic_actor, make_tanh_actor
+
+
+def _warm_critic(loss, steps=3):
+    """A few critic updates, so that the zero-initialised output layers carry signal back to every layer."""
+    optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), 1e-2)
+    for _ in range(steps):
+        optimizer.zero_grad()
+        loss(make_batch())["loss_value"].backward()
+        optimizer.step()
+
+
+def _grads(params):
+    return {k: v.grad for k, v in params.items(True, True) if v.requires_grad}  # buffers excluded
+
+
+def _zero_grads(loss):
+    for p in loss.parameters():
+        p.grad = None
+
+
+def test_default_keys_and_set_keys():
+    loss = VDRLLoss(make_tanh_actor(), make_critic())
+    assert loss.tensor_keys.action == "action" and loss.tensor_keys.reward == "reward"
+    assert loss.tensor_keys.log_prob == "action_log_prob" and loss.tensor_keys.terminated == "terminated"
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss.set_keys(rewardd="r")
+    loss.set_keys(reward="my_reward")
+    assert loss.value_estimator.tensor_keys.reward == "my_reward"
+    assert ("next", "my_reward") in loss.in_keys and ("next", "reward") not in loss.in_keys
+    out = loss(make_batch(reward_key="my_reward"))
+    assert torch.isfinite(out["loss_value"])
+    with pytest.raises(KeyError):
+        loss(make_batch())  # the default key is no longer read
+
+
+def test_gradient_isolation_per_loss_term():
+    loss = VDRLLoss(make_tanh_actor(), make_critic())
+    _warm_critic(loss)
+    out = loss(make_batch())
+
+    _zero_grads(loss)
+    out["loss_value"].backward(retain_graph=True)
+    assert all(g is None for g in _grads(loss.actor_network_params).values())
+    assert loss.log_alpha.grad is None
+    assert all(g is not None and g.abs().sum() > 0 for g in _grads(loss.value_network_params).values())
+
+    _zero_grads(loss)
+    out["loss_actor"].backward(retain_graph=True)
+    assert all(g is None for g in _grads(loss.value_network_params).values())
+    assert loss.log_alpha.grad is None
+    assert all(g is not None and g.abs().sum() > 0 for g in _grads(loss.actor_network_params).values())
+
+    _zero_grads(loss)
+    out["loss_alpha"].backward(retain_graph=True)
+    assert loss.log_alpha.grad is not None
+    assert all(g is None for g in _grads(loss.actor_network_params).values())
+    assert all(g is None for g in _grads(loss.value_network_params).values())
+
+    _zero_grads(loss)
+    (out["loss_value"] + out["loss_actor"] + out["loss_alpha"]).backward()
+    for name, param in loss.named_parameters():
+        assert param.grad is not None and param.grad.abs().sum() > 0, name
+    for target in (loss.target_value_network_params, loss.target_actor_network_params):
+        assert all(not v.requires_grad and v.grad is None for v in target.values(True, True))
+
+
+def test_actor_loss_samples_actions_in_random_mode():
+    seen = []
+
+    def record(observation):
+        seen.append(exploration_type())
+        return torch.tanh(observation[..., :ACT_DIM])
+
+    actor = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(OBS_DIM, OBS_DIM)), ["observation"], ["hidden"])
+    actor = torch.nn.ModuleList([actor])  # a parametrised module is needed for convert_to_functional
+    recording = TensorDictModule(record, ["observation"], ["action"])
+    recording.extra = actor  # give it parameters
+    loss = VDRLLoss(recording, make_critic())
+    loss.actor_loss(make_batch())
+    assert seen and all(mode == ExplorationType.RANDOM for mode in seen)
+
+
+def test_target_params_unchanged_by_backward_and_moved_by_tau():
+    loss = VDRLLoss(make_tanh_actor(), make_critic())
+    updater = SoftUpdate(loss, tau=0.1)
+    before = {name: getattr(loss, name).clone() for name in ("target_value_network_params", "target_actor_network_params")}
+    optimizer = torch.optim.SGD(loss.parameters(), lr=0.5)
+    out = loss(make_batch())
+    (out["loss_value"] + out["loss_actor"] + out["loss_alpha"]).backward()
+    for name, old in before.items():
+        assert (getattr(loss, name) == old).all()
+    optimizer.step()
+    updater.step()
+    for name, old in before.items():
+        source = getattr(loss, name[len("target_"):])
+        expected = old.apply(lambda t, s: t + 0.1 * (s.detach() - t), source)
+        new = getattr(loss, name)
+        for key, value in expected.items(True, True):
+            torch.testing.assert_close(new.get(key), value)
+        assert (new != old).any()
+
+
+def test_tensordict_free_call_equals_tensordict_call():
+    loss = VDRLLoss(make_tanh_actor(), make_critic())
+    data = make_batch()
+    state = {k: v.clone() for k, v in loss.state_dict().items()}  # a call updates the return normaliser: start both calls from one state
+    torch.manual_seed(7)
+    expected = loss(data.clone())
+    kwargs = {"_".join(key) if isinstance(key, tuple) else key: data.get(key) for key in loss.in_keys}
+    loss.load_state_dict(state)
+    torch.manual_seed(7)
+    values = loss(**kwargs)
+    assert len(values) == len(loss.out_keys)
+    for key, value in zip(loss.out_keys, values):
+        torch.testing.assert_close(value, expected[key])
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+def test_reductions(reduction):
+    data = make_batch(16)
+    loss = VDRLLoss(make_tanh_actor(), make_critic(), reduction="none")
+    state = {k: v.clone() for k, v in loss.state_dict().items()}
+    torch.manual_seed(11)
+    per_element = loss(data.clone())
+    loss = VDRLLoss(make_tanh_actor(), make_critic(), reduction=reduction)
+    loss.load_state_dict(state)
+    torch.manual_seed(11)
+    out = loss(data.clone())
+    reduce = {"mean": torch.mean, "sum": torch.sum, "none": lambda x: x}[reduction]
+    for key in ("loss_value", "loss_actor", "loss_alpha"):
+        torch.testing.assert_close(out[key], reduce(per_element[key]), rtol=1e-4, atol=1e-4)
+    if reduction == "none":
+        assert out.batch_size == (16,) and out["loss_value"].shape == (16,) and out["q_estimate"].shape == (16,)
+    else:
+        assert out["loss_value"].shape == () and out["alpha"].shape == ()
+
+
+def test_state_dict_round_trip():
+    loss = VDRLLoss(make_tanh_actor(), make_critic())
+    _warm_critic(loss)
+    state = {k: v.clone() for k, v in loss.state_dict().items()}
+    assert any("return_normalizer" in k for k in state) and any(k.startswith("target_value_network_params") for k in state)
+    other = VDRLLoss(make_tanh_actor(), make_critic())
+    other.load_state_dict(state)
+    for key, value in other.state_dict().items():
+        torch.testing.assert_close(value, state[key])
+    data = make_batch()
+    torch.manual_seed(3)
+    a = loss(data.clone())
+    torch.manual_seed(3)
+    b = other(data.clone())
+    for key in loss.out_keys:
+        torch.testing.assert_close(a[key], b[key])
+
+
+def test_single_critic_is_copied_and_reinitialised_list_keeps_its_members():
+    critic = make_critic()
+    loss = VDRLLoss(make_tanh_actor(), critic, num_value_nets=3)
+    weights = loss.value_network_params["condition_layer", "weight"]
+    assert weights.shape[0] == 3
+    torch.testing.assert_close(weights[0], critic.denoiser.condition_layer.weight)
+    assert not torch.allclose(weights[1], weights[2]) and not torch.allclose(weights[0], weights[1])
+    critics = [make_critic() for _ in range(2)]
+    loss = VDRLLoss(make_tanh_actor(), critics)
+    for i, member in enumerate(critics):
+        torch.testing.assert_close(loss.value_network_params["condition_layer", "weight"][i], member.denoiser.condition_layer.weight)
+    single = VDRLLoss(make_tanh_actor(), make_critic(), num_value_nets=1)
+    assert torch.isfinite(single(make_batch())["loss_value"])
+
+
+def test_entropy_switch_and_deterministic_actor():
+    assert "loss_alpha" not in VDRLLoss(make_tanh_actor(), make_critic(), entropy=False)(make_batch()).keys()
+    assert "loss_alpha" not in VDRLLoss(make_deterministic_actor(), make_critic())(make_batch()).keys()
+    loss = VDRLLoss(make_tanh_actor(), make_critic())
+    assert loss.target_entropy.item() == -ACT_DIM
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"num_value_nets": 0}, "num_value_nets"),
+        ({"num_samples": 0}, "num_samples"),
+        ({"selection": "max"}, "selection rule 'max'"),
+        ({"reduction": "median"}, "reduction 'median'"),
+        ({"gamma": 1.5}, "gamma"),
+    ],
+)
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        VDRLLoss(make_tanh_actor(), make_critic(), **kwargs)
+
+
+def test_mismatched_shapes_are_named():
+    loss = VDRLLoss(make_tanh_actor(obs_dim=4), make_critic(obs_dim=4))
+    with pytest.raises(ValueError, match="observation_dim=4"):
+        loss(make_batch(obs_dim=3))
+
+
+def test_nan_target_is_reported():
+    data = make_batch()
+    data["next", "reward"][0] = float("nan")
+    with pytest.raises(FloatingPointError, match="target return"):
+        VDRLLoss(make_tanh_actor(), make_critic())(data)
+
+
+def test_value_estimates_reach_the_true_return():
+    """r = 100 forever, gamma = 0.8: every Q is exactly 500. Checks magnitudes, not just rankings."""
+    loss = VDRLLoss(make_deterministic_actor(), make_critic(width=64), gamma=0.8)
+    updater = SoftUpdate(loss, tau=0.1)
+    optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), 1e-3)
+    for _ in range(400):
+        data = make_batch(64)
+        data["next", "reward"].fill_(100.0)
+        out = loss(data)
+        optimizer.zero_grad()
+        out["loss_value"].backward()
+        optimizer.step()
+        updater.step()
+    q = loss.q_estimate(torch.randn(256, OBS_DIM), torch.rand(256, ACT_DIM) * 2 - 1)
+    assert q.mean().item() == pytest.approx(500, rel=0.03)
+
+
+def _diffusion_actor():
+    return DiffusionActor(action_dim=ACT_DIM, obs_dim=OBS_DIM, num_steps=5)
+
+
+@pytest.mark.parametrize("make_actor", [make_tanh_actor, make_deterministic_actor, _diffusion_actor])
+def test_short_training_loop_with_each_actor_kind(make_actor):
+    actor = make_actor()
+    loss = VDRLLoss(actor, make_critic())
+    updater = SoftUpdate(loss, tau=0.05)
+    optimizer = torch.optim.Adam(loss.parameters(), 1e-3)
+    actor_before = loss.actor_network_params.clone()
+    target_before = loss.target_actor_network_params.clone()
+    for _ in range(10):
+        out = loss(make_batch())
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        assert torch.isfinite(total)
+        optimizer.zero_grad()
+        total.backward()
+        optimizer.step()
+        updater.step()
+    assert (loss.actor_network_params != actor_before).any()
+    assert (loss.target_actor_network_params != target_before).any()
+    # the collector's actor shares its weights with the loss
+    td = actor(TensorDict(observation=torch.randn(4, OBS_DIM), batch_size=[4]))
+    assert td["action"].shape == (4, ACT_DIM)

@@ -1,0 +1,63 @@
+import math
+
+import pytest
+import torch
+
+from torchrl_vdrl import NoiseSchedule
+
+
+def test_linear_betas_are_evenly_spaced():
+    schedule = NoiseSchedule(10, "linear")
+    torch.testing.assert_close(schedule.betas, torch.linspace(1e-4, 2e-2, 10))
+    torch.testing.assert_close(schedule.alphas_cumprod, torch.cumprod(1 - schedule.betas, 0))
+
+
+def test_cosine_alpha_bar_matches_closed_form():
+    T, s = 10, 0.008
+    schedule = NoiseSchedule(T, "cosine")
+    f = lambda t: math.cos((t / T + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
+    expected = torch.tensor([f(t) / f(0) for t in range(1, T)])
+    # every step but the last, whose beta is clipped at 0.999
+    torch.testing.assert_close(schedule.alphas_cumprod[:-1], expected, rtol=1e-5, atol=1e-7)
+    assert schedule.betas[-1].item() == pytest.approx(0.999)
+
+
+def test_vp_alpha_bar_matches_closed_form():
+    T = 10
+    schedule = NoiseSchedule(T, "vp")
+    # log alpha_bar_t = -sum_{k<=t} (b_min / T + (b_max - b_min) (2k - 1) / (2 T^2)) = -(b_min t / T + 4.95 t^2 / T^2)
+    t = torch.arange(1, T + 1, dtype=torch.float64)
+    expected = torch.exp(-(0.1 * t / T + 0.5 * 9.9 * t**2 / T**2))
+    torch.testing.assert_close(schedule.alphas_cumprod, expected.float())
+
+
+@pytest.mark.parametrize("kind", ["linear", "cosine", "vp"])
+def test_posterior_coefficients(kind):
+    sch = NoiseSchedule(7, kind)
+    ab, ab_prev, beta = sch.alphas_cumprod, sch.alphas_cumprod_prev, sch.betas
+    torch.testing.assert_close(ab_prev[1:], ab[:-1])
+    assert ab_prev[0] == 1
+    torch.testing.assert_close(sch.posterior_variance, beta * (1 - ab_prev) / (1 - ab))
+    # the posterior mean of x_{t-1} given x_0 and x_t = sqrt(ab) x_0 (no noise) is sqrt(ab_prev) x_0
+    x0 = torch.randn(7)
+    mean = sch.posterior_mean_coef1 * x0 + sch.posterior_mean_coef2 * (ab.sqrt() * x0)
+    torch.testing.assert_close(mean, ab_prev.sqrt() * x0, rtol=1e-4, atol=1e-5)
+
+
+def test_predict_start_inverts_q_sample():
+    sch = NoiseSchedule(10, "cosine")
+    x0, eps = torch.randn(5, 1), torch.randn(5, 1)
+    for t in range(9):  # the last step of the cosine schedule has alpha_bar ~ 2e-5: ill-conditioned in float32
+        x_t = sch.q_sample(x0, torch.full((5, 1), t), eps)
+        torch.testing.assert_close(sch.predict_start(x_t, t, eps), x0, rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True])
+def test_bad_num_steps(bad):
+    with pytest.raises(ValueError, match="num_steps"):
+        NoiseSchedule(bad)
+
+
+def test_unknown_kind_lists_allowed():
+    with pytest.raises(ValueError, match="'quadratic'.*linear.*cosine.*vp"):
+        NoiseSchedule(10, "quadratic")

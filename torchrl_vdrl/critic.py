@@ -1,0 +1,145 @@
+"""The diffusion value distribution Z_theta(. | s, a): reverse-chain sampling (eq. 4) and the
+denoising loss (eq. 10).
+
+A return sample is drawn by starting from x_T ~ N(0, 1) and applying T reverse steps
+x_{t-1} ~ N(mu_theta(x_t, t, s, a), sigma_t^2) whose mean is the DDPM posterior mean around the x_0
+implied by the predicted noise. The chain runs in the normalised space of ``ReturnNormalizer`` and the
+result is mapped back to raw returns, so the critic works on returns of any scale.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from .denoiser import DenoisingMLP
+from .normalization import ReturnNormalizer
+from .schedule import NoiseSchedule
+
+
+class DiffusionCritic(TensorDictModuleBase):
+    """A conditional DDPM over the scalar return Z(s, a).
+
+    Args:
+        denoiser: the noise predictor eps_theta(x_t, t, s, a), e.g. :class:`DenoisingMLP`.
+        schedule: the :class:`NoiseSchedule` (its ``num_steps`` is the paper's T).
+        in_keys: the observation and action keys read by ``forward``.
+        out_keys: the key ``forward`` writes one return sample to, shape ``[*batch, 1]``.
+        normalizer: the :class:`ReturnNormalizer` mapping raw returns to the diffused space; defaults
+            to running target statistics with momentum 0.01. Paper-silent choice, see its module doc.
+        clip_denoised: the predicted x_0 is clamped to ``[-clip_denoised, clip_denoised]`` at every
+            reverse step, in the *normalised* space (Diffusion-QL clamps to the action bounds; returns
+            have none, so we clamp at 5 standard deviations of the targets). ``None`` disables it.
+            Clipping matters most at the first reverse step of the cosine schedule, where
+            1 / sqrt(alpha_bar_T) amplifies the noise-prediction error by a factor of about 100.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> critic = DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10))
+        >>> td = critic(TensorDict(observation=torch.randn(4, 3), action=torch.randn(4, 2), batch_size=[4]))
+        >>> td["return_sample"].shape
+        torch.Size([4, 1])
+        >>> critic.sample(torch.randn(4, 3), torch.randn(4, 2), num_samples=8).shape
+        torch.Size([8, 4, 1])
+        >>> critic.denoising_loss(torch.randn(4, 3), torch.randn(4, 2), torch.randn(4, 1)).shape
+        torch.Size([4])
+    """
+
+    def __init__(
+        self,
+        denoiser: DenoisingMLP,
+        schedule: NoiseSchedule,
+        in_keys: Sequence[NestedKey] = ("observation", "action"),
+        out_keys: Sequence[NestedKey] = ("return_sample",),
+        *,
+        normalizer: ReturnNormalizer | None = None,
+        clip_denoised: float | None = 5.0,
+    ) -> None:
+        super().__init__()
+        if len(in_keys) != 2:
+            raise ValueError(f"in_keys must name the observation and the action, got {in_keys!r}.")
+        if len(out_keys) != 1:
+            raise ValueError(f"out_keys must name one return-sample key, got {out_keys!r}.")
+        if clip_denoised is not None and not clip_denoised > 0:
+            raise ValueError(f"clip_denoised must be > 0 or None, got {clip_denoised!r}.")
+        self.in_keys = list(in_keys)
+        self.out_keys = list(out_keys)
+        self.denoiser = denoiser
+        self.schedule = schedule
+        self.normalizer = ReturnNormalizer() if normalizer is None else normalizer
+        self.clip_denoised = clip_denoised
+
+    @property
+    def num_steps(self) -> int:
+        return self.schedule.num_steps
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation, action = (tensordict.get(key) for key in self.in_keys)
+        tensordict.set(self.out_keys[0], self.sample(observation, action)[0])
+        return tensordict
+
+    def sample(self, observation: torch.Tensor, action: torch.Tensor, num_samples: int = 1) -> torch.Tensor:
+        """Runs the reverse chain: ``num_samples`` draws of Z(s, a), shape ``[num_samples, *batch, 1]``.
+
+        Differentiable with respect to ``action``, ``observation`` and the denoiser's parameters.
+        """
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
+        schedule = self.schedule
+        condition = self.denoiser.condition(observation, action)
+        steps = torch.arange(schedule.num_steps, device=condition.device)
+        time_features = self.denoiser.time_features(steps)  # [T, width], one row per step index
+        batch = condition.shape[:-1]
+        x = torch.randn(num_samples, *batch, 1, device=condition.device, dtype=condition.dtype)
+        noise = torch.randn(schedule.num_steps, num_samples, *batch, 1, device=x.device, dtype=x.dtype)
+        for t in reversed(range(schedule.num_steps)):
+            eps = self._noise_prediction(x, t, self.denoiser.denoise(x, time_features[t], condition))
+            x0 = schedule.predict_start(x, t, eps)
+            if self.clip_denoised is not None:
+                x0 = x0.clamp(-self.clip_denoised, self.clip_denoised)
+            x = schedule.posterior_step(x0, x, t, noise[t])
+        return self.normalizer.denormalize(x)
+
+    def denoising_loss(
+        self,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        target_return: torch.Tensor,
+        *,
+        update_normalizer: bool = True,
+    ) -> torch.Tensor:
+        """Eq. 10 per element, shape ``[*batch]``: || eps - eps_theta(sqrt(ab_t) y + sqrt(1 - ab_t) eps, t, s, a) ||^2
+        with y the normalised ``target_return`` (shape ``[*batch, 1]``) and t uniform over the T steps.
+
+        In training mode, and unless ``update_normalizer=False``, the targets first update the
+        normalisation statistics (the way batch norm updates its running statistics).
+        """
+        if target_return.shape != (*observation.shape[:-1], 1):
+            raise ValueError(
+                f"target_return has shape {tuple(target_return.shape)}; expected "
+                f"{(*observation.shape[:-1], 1)} (the observation batch shape, then 1)."
+            )
+        if update_normalizer and self.training:
+            self.normalizer.update_(target_return)
+        y = self.normalizer.normalize(target_return.detach())
+        t = torch.randint(0, self.schedule.num_steps, y.shape[:-1], device=y.device)
+        noise = torch.randn_like(y)
+        x_t = self.schedule.q_sample(y, t.unsqueeze(-1), noise)
+        eps = self._noise_prediction(x_t, t.unsqueeze(-1), self.denoiser(x_t, t, observation, action))
+        return (eps - noise).square().sum(-1)
+
+    def _noise_prediction(self, x_t: torch.Tensor, t: torch.Tensor | int, residual: torch.Tensor) -> torch.Tensor:
+        """eps_theta = sqrt(1 - alpha_bar_t) x_t + denoiser output.
+
+        The first term is the exact noise prediction for N(0, 1) data, so the denoiser learns the
+        departure of the (normalised) return distribution from N(0, 1), and a denoiser whose output
+        layer starts at zero samples N(0, 1): the critic starts as a standard normal around the running
+        mean of the targets. Without it, an untrained denoiser's errors are amplified by
+        1 / sqrt(alpha_bar_T) (~200 for the cosine schedule), samples pile up at the clipping bounds,
+        and targets built from them inflate the normaliser's scale, which widens the samples again:
+        a feedback that drove return estimates to -1e5 within 100 updates in our tests.
+        """
+        return self.schedule.sqrt_one_minus_alphas_cumprod[t] * x_t + residual

@@ -1,0 +1,135 @@
+"""The noise predictor eps_theta(x_t, t, s, a) of the value diffusion model (eq. 10).
+
+The architecture follows Diffusion-QL's MLP denoiser with the paper's sizes (Table 3: two hidden
+layers of 256 units, Mish): a sinusoidal embedding of t passed through a small Mish MLP, concatenated
+with the noisy return x_t and the conditioning (s, a), then the hidden layers.
+
+The first layer acts on a concatenation ``[x_t, time, s, a]``; it is stored as three blocks so that
+the reverse chain can compute the (s, a) block once per chain and the time block once per step index,
+instead of T times per sample. ``forward`` computes exactly the concatenated layer.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+
+class SinusoidalTimeEmbedding(nn.Module):
+    """The transformer position embedding of an integer diffusion step: [sin(t w_k), cos(t w_k)]."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        if dim < 2 or dim % 2:
+            raise ValueError(f"time_embed_dim must be an even integer >= 2, got {dim!r}.")
+        half = dim // 2
+        scale = math.log(10000) / max(half - 1, 1)
+        self.register_buffer("frequencies", torch.exp(-scale * torch.arange(half, dtype=torch.float32)))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        angles = t.to(self.frequencies.dtype).unsqueeze(-1) * self.frequencies
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class DenoisingMLP(nn.Module):
+    """eps_theta(x_t, t, s, a): predicts the noise that was added to a (normalised) return sample.
+
+    Args:
+        observation_dim: size of the last dimension of the observation.
+        action_dim: size of the last dimension of the action.
+        num_cells: widths of the hidden layers; the paper uses ``(256, 256)``.
+        activation: the hidden activation class; the paper uses ``nn.Mish`` for the value networks.
+        time_embed_dim: size of the sinusoidal embedding of t (Diffusion-QL uses 16).
+
+    Examples:
+        >>> net = DenoisingMLP(observation_dim=3, action_dim=2)
+        >>> eps = net(torch.randn(5, 1), torch.randint(0, 10, (5,)), torch.randn(5, 3), torch.randn(5, 2))
+        >>> eps.shape
+        torch.Size([5, 1])
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        num_cells: Sequence[int] = (256, 256),
+        activation: type[nn.Module] = nn.Mish,
+        time_embed_dim: int = 16,
+    ) -> None:
+        super().__init__()
+        for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        num_cells = tuple(num_cells)
+        if not num_cells or any(not isinstance(c, int) or c < 1 for c in num_cells):
+            raise ValueError(f"num_cells must be a non-empty sequence of positive integers, got {num_cells!r}.")
+        self.observation_dim = observation_dim
+        self.action_dim = action_dim
+        width = num_cells[0]
+        self.time_embedding = nn.Sequential(
+            SinusoidalTimeEmbedding(time_embed_dim),
+            nn.Linear(time_embed_dim, 2 * time_embed_dim),
+            activation(),
+            nn.Linear(2 * time_embed_dim, time_embed_dim),
+        )
+        # First layer, split by input block: W [x_t, time, s, a] + b = W_x x_t + W_t time + W_c [s, a] + b.
+        self.input_layer = nn.Linear(1, width)
+        self.time_layer = nn.Linear(time_embed_dim, width, bias=False)
+        self.condition_layer = nn.Linear(observation_dim + action_dim, width, bias=False)
+        layers: list[nn.Module] = [activation()]
+        for w_in, w_out in zip(num_cells[:-1], num_cells[1:]):
+            layers += [nn.Linear(w_in, w_out), activation()]
+        layers.append(nn.Linear(num_cells[-1], 1))
+        self.body = nn.Sequential(*layers)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Re-draws every weight with PyTorch's default initialisation, as a freshly built net has."""
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                module.reset_parameters()
+        # The three blocks of the first layer are one Linear of fan-in 1 + time + |s| + |a|:
+        # initialise them with that fan-in, as a single concatenated layer would be.
+        fan_in = self.input_layer.in_features + self.time_layer.in_features + self.condition_layer.in_features
+        bound = 1 / math.sqrt(fan_in)
+        for block in (self.input_layer.weight, self.input_layer.bias, self.time_layer.weight, self.condition_layer.weight):
+            nn.init.uniform_(block, -bound, bound)
+        # The output layer starts at zero: with DiffusionCritic's prior term an untrained critic samples
+        # the standard normal in its normalised space instead of amplified noise (see critic.py).
+        output = self.body[-1]
+        nn.init.zeros_(output.weight)
+        nn.init.zeros_(output.bias)
+
+    def condition(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The first-layer contribution of (s, a), shape ``[*batch, width]``; constant along a chain."""
+        if observation.shape[-1:] != (self.observation_dim,):
+            raise ValueError(
+                f"observation has shape {tuple(observation.shape)}, but the denoiser expects a last "
+                f"dimension of observation_dim={self.observation_dim}."
+            )
+        if action.shape[-1:] != (self.action_dim,):
+            raise ValueError(
+                f"action has shape {tuple(action.shape)}, but the denoiser expects a last "
+                f"dimension of action_dim={self.action_dim}."
+            )
+        if observation.shape[:-1] != action.shape[:-1]:
+            raise ValueError(
+                f"observation batch shape {tuple(observation.shape[:-1])} and action batch shape "
+                f"{tuple(action.shape[:-1])} differ."
+            )
+        return self.condition_layer(torch.cat([observation, action], dim=-1))
+
+    def time_features(self, t: torch.Tensor) -> torch.Tensor:
+        """The first-layer contribution of the step index t, shape ``[*t.shape, width]``."""
+        return self.time_layer(self.time_embedding(t))
+
+    def denoise(self, x_t: torch.Tensor, time_features: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        """eps_theta from precomputed time and condition features (broadcast against ``x_t[..., :1]``)."""
+        return self.body(self.input_layer(x_t) + time_features + condition)
+
+    def forward(
+        self, x_t: torch.Tensor, t: torch.Tensor, observation: torch.Tensor, action: torch.Tensor
+    ) -> torch.Tensor:
+        return self.denoise(x_t, self.time_features(t), self.condition(observation, action))

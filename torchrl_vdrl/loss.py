@@ -1,0 +1,385 @@
+"""Algorithm 1 of the paper as a TorchRL ``LossModule``: the critics' loss (eqs. 10-12), the actor's
+loss (eq. 13) and, where the paper is silent, SAC's automatic entropy temperature (as in DSAC-T).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictParams, dispatch
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
+
+from .critic import DiffusionCritic
+from .ensemble import ensemble_denoising_loss, ensemble_sample
+from .target import SampleSelectionTarget
+
+REDUCTIONS = ("mean", "sum", "none")
+
+
+def _reset_parameters(module: nn.Module) -> None:
+    for submodule in module.modules():
+        if submodule is not module and hasattr(submodule, "reset_parameters"):
+            submodule.reset_parameters()
+    if hasattr(module, "reset_parameters"):
+        module.reset_parameters()
+
+
+class VDRLLoss(LossModule):
+    r"""Value Diffusion RL (Hu et al.): a policy trained against N diffusion value distributions.
+
+    Per batch of transitions (s, a, r, s', terminated):
+
+    - **target** (eq. 11, :class:`SampleSelectionTarget`): a' from the *target* policy, one return
+      sample from each *target* critic, the smallest kept: y = r + gamma (1 - terminated) min_i Z_i(s', a')
+      (minus alpha log pi'(a'|s') with the entropy term).
+    - ``loss_value`` (eq. 10 / 12): the DDPM noise-prediction loss of every critic on y, summed over
+      the critics. y first updates the shared return normaliser.
+    - ``loss_actor`` (eq. 13): -min_i (1/K) sum_k Z_i^k(s, a) with a ~ pi(.|s) reparameterised and the K
+      samples drawn through the whole reverse chain, so the gradient flows into a (plus alpha log pi(a|s)
+      with the entropy term). The critics' weights are detached: no gradient reaches them.
+    - ``loss_alpha``: SAC's temperature loss -log(alpha) (log pi(a|s) + target_entropy), with the entropy term only.
+
+    Targets of the critics *and* of the actor (Algorithm 1, lines 13-14) are created here; update both
+    with ``torchrl.objectives.SoftUpdate(loss, tau=0.005)``.
+
+    Choices where the paper is silent (each a switch):
+
+    - ``entropy=True``: eq. 13 has no entropy term, but a Gaussian policy trained on it collapses; its
+      ancestor DSAC-T uses SAC's soft objective with automatic temperature and target entropy -|A|.
+      ``entropy=False`` gives eq. 13 as written. An actor that writes no log-probability (a
+      deterministic or a diffusion actor) gets no entropy term whatever this says.
+    - ``num_samples=1``: the Monte-Carlo size of eq. 13's expectation. One reparameterised sample is an
+      unbiased gradient of each critic's mean and keeps the update's cost at one chain per critic.
+    - return normalisation and x_0 clipping live in :class:`DiffusionCritic`.
+
+    Args:
+        actor_network: a TorchRL actor that writes ``action`` (and ``action_log_prob`` for the entropy
+            term): ``ProbabilisticActor`` with ``TanhNormal(return_log_prob=True)``, a deterministic
+            ``TensorDictModule``, or ``torchrl.modules.DiffusionActor``.
+        value_network: one :class:`DiffusionCritic` (copied ``num_value_nets`` times, the copies
+            re-initialised independently) or a list of ``num_value_nets`` separately built ones. The
+            first critic's schedule and normaliser serve every member and every target copy.
+
+    Keyword Args:
+        num_value_nets: N, the number of critics (2 in the paper).
+        selection: the target's selection rule, ``"min"`` (eq. 11), ``"mean"`` or ``"independent"``.
+        num_samples: K, return samples per critic in the actor loss.
+        entropy: whether to add SAC's entropy term with automatic temperature (see above).
+        alpha_init: initial temperature.
+        target_entropy: the temperature's target; ``"auto"`` is -|A|.
+        gamma: discount of the TD(0) value estimator (0.99 when ``None``).
+        reduction: ``"mean"``, ``"sum"`` or ``"none"`` over the batch.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule, NormalParamExtractor
+        >>> from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
+        >>> net = torch.nn.Sequential(MLP(in_features=3, out_features=4, num_cells=[32]), NormalParamExtractor())
+        >>> actor = ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=TanhNormal, return_log_prob=True)
+        >>> critic = DiffusionCritic(DenoisingMLP(3, 2, num_cells=(32, 32)), NoiseSchedule(10))
+        >>> loss = VDRLLoss(actor, critic)
+        >>> updater = SoftUpdate(loss, tau=0.005)
+        >>> data = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2) * 2 - 1,
+        ...     "next": {"observation": torch.randn(8, 3), "reward": torch.randn(8, 1),
+        ...              "done": torch.zeros(8, 1, dtype=torch.bool),
+        ...              "terminated": torch.zeros(8, 1, dtype=torch.bool)}}, [8])
+        >>> out = loss(data)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_alpha', 'loss_value']
+        >>> (out["loss_value"] + out["loss_actor"] + out["loss_alpha"]).backward()
+        >>> updater.step()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read and written by the loss; change them with ``set_keys``.
+
+        Attributes:
+            action: the action taken in the data, and the key actors write. Defaults to ``"action"``.
+            log_prob: the log-probability the actor writes. Defaults to ``"action_log_prob"``.
+            value: where the selected next-state return is handed to the value estimator.
+                Defaults to ``"state_value"``.
+            value_target: where the target return is written. Defaults to ``"value_target"``.
+            reward, done, terminated: the ``"next"`` entries read by the value estimator.
+        """
+
+        action: NestedKey = "action"
+        log_prob: NestedKey = "action_log_prob"
+        value: NestedKey = "state_value"
+        value_target: NestedKey = "value_target"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+
+    actor_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    value_network: nn.Module
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        value_network: DiffusionCritic | Sequence[DiffusionCritic],
+        *,
+        num_value_nets: int = 2,
+        selection: str = "min",
+        num_samples: int = 1,
+        entropy: bool = True,
+        alpha_init: float = 1.0,
+        target_entropy: float | str = "auto",
+        gamma: float | None = None,
+        reduction: str = "mean",
+    ) -> None:
+        super().__init__()
+        if isinstance(num_value_nets, bool) or not isinstance(num_value_nets, int) or num_value_nets < 1:
+            raise ValueError(f"num_value_nets must be an integer >= 1, got {num_value_nets!r}.")
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
+        if reduction not in REDUCTIONS:
+            raise ValueError(f"Unknown reduction {reduction!r}; allowed reductions are {REDUCTIONS}.")
+        if not alpha_init > 0:
+            raise ValueError(f"alpha_init must be > 0, got {alpha_init!r}.")
+        if gamma is not None and not 0 < gamma <= 1:
+            raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}.")
+        critics = self._ensemble_members(value_network, num_value_nets)
+        self.num_value_nets = num_value_nets
+        self.num_samples = num_samples
+        self.reduction = reduction
+        self._gamma = gamma
+
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
+        # Only the denoisers are stacked: schedule and normaliser are shared (see ensemble.py). Separately
+        # built members keep their own initialisation (expand_dim on one module would re-draw them).
+        self.convert_to_functional(
+            [critic.denoiser for critic in critics], "value_network", expand_dim=num_value_nets, create_target_params=True
+        )
+        critic = critics[0]
+        self.__dict__["critic"] = critic
+        # Registered so that state_dict and .to() carry them; they are the first critic's own modules.
+        self.noise_schedule = critic.schedule
+        self.return_normalizer = critic.normalizer
+
+        self.entropy = bool(entropy) and self.tensor_keys.log_prob in actor_network.out_keys
+        if self.entropy:
+            if target_entropy == "auto":
+                target_entropy = -float(critic.denoiser.action_dim)
+            self.register_buffer("target_entropy", torch.tensor(float(target_entropy)))
+            self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
+        self.__dict__["sample_selection"] = SampleSelectionTarget(
+            actor_network, critic, selection=selection, value_estimator=self.value_estimator, **self._target_keys()
+        )
+
+    @staticmethod
+    def _ensemble_members(value_network, num_value_nets: int) -> list[DiffusionCritic]:
+        if isinstance(value_network, DiffusionCritic):
+            copies = [copy.deepcopy(value_network) for _ in range(num_value_nets - 1)]
+            for member in copies:
+                _reset_parameters(member.denoiser)
+            return [value_network, *copies]
+        critics = list(value_network)
+        if not all(isinstance(c, DiffusionCritic) for c in critics):
+            raise TypeError("value_network must be a DiffusionCritic or a sequence of DiffusionCritic.")
+        if len(critics) != num_value_nets:
+            raise ValueError(f"Got {len(critics)} critics but num_value_nets={num_value_nets}; they must match.")
+        steps = {c.num_steps for c in critics}
+        if len(steps) != 1:
+            raise ValueError(f"All critics must share one number of diffusion steps, got {sorted(steps)}.")
+        return critics
+
+    def _target_keys(self) -> dict:
+        keys = self.tensor_keys
+        return {"action_key": keys.action, "log_prob_key": keys.log_prob, "value_key": keys.value,
+                "value_target_key": keys.value_target}
+
+    # ----------------------------------------------------------------------------- TorchRL plumbing
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                value=self.tensor_keys.value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        selection = self.__dict__.get("sample_selection")
+        if selection is not None:
+            for name, key in self._target_keys().items():
+                setattr(selection, name, key)
+        self._in_keys = None
+
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> VDRLLoss:
+        if self._gamma is not None:
+            hyperparams.setdefault("gamma", self._gamma)
+        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
+        if value_type is None:
+            return self
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=(ValueEstimators.TD0,),
+            tensor_keys={
+                "value_target": self.tensor_keys.value_target,
+                "value": self.tensor_keys.value,
+                "reward": self.tensor_keys.reward,
+                "done": self.tensor_keys.done,
+                "terminated": self.tensor_keys.terminated,
+            },
+            value_network=None,
+            **hp,
+        )
+        selection = self.__dict__.get("sample_selection")
+        if selection is not None:
+            selection.value_estimator = self._value_estimator
+        return self
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if getattr(self, "_in_keys", None) is None:
+            keys = self.tensor_keys
+            observation = self.critic.in_keys[0]
+            actor_keys = list(self.actor_network.in_keys)
+            self._in_keys = sorted(
+                {keys.action, observation, *actor_keys, ("next", observation), ("next", keys.reward),
+                 ("next", keys.done), ("next", keys.terminated), *[("next", k) for k in actor_keys]},
+                key=str,
+            )
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[str]:
+        keys = ["loss_value", "loss_actor", "q_estimate", "target_return"]
+        if self.entropy:
+            keys += ["loss_alpha", "alpha", "entropy"]
+        return keys
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        raise AttributeError("VDRLLoss.out_keys are fixed by its configuration.")
+
+    @property
+    def _alpha(self) -> torch.Tensor:
+        return self.log_alpha.detach().exp()
+
+    # ----------------------------------------------------------------------------- the losses
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        present = set(tensordict.keys(True, True))
+        missing = [key for key in self.in_keys if key not in present]
+        if missing:
+            raise KeyError(f"VDRLLoss: the input lacks the keys {missing}; it reads {self.in_keys} (see set_keys).")
+        denoiser = self.critic.denoiser
+        observation_key = self.critic.in_keys[0]
+        for key, size, name in (
+            (observation_key, denoiser.observation_dim, "observation_dim"),
+            (("next", observation_key), denoiser.observation_dim, "observation_dim"),
+            (self.tensor_keys.action, denoiser.action_dim, "action_dim"),
+        ):
+            shape = tensordict.get(key).shape
+            if shape[-1:] != (size,):
+                raise ValueError(f"VDRLLoss: {key!r} has shape {tuple(shape)}, but the critic expects {name}={size}.")
+        loss_value, value_info = self.value_loss(tensordict)
+        loss_actor, actor_info = self.actor_loss(tensordict)
+        out = {
+            "loss_value": loss_value,
+            "loss_actor": loss_actor,
+            "q_estimate": self._reduce_diagnostic(actor_info["q_estimate"]),
+            "target_return": self._reduce_diagnostic(value_info["target_return"]),
+        }
+        if self.entropy:
+            log_prob = actor_info["log_prob"]
+            out["loss_alpha"] = self.alpha_loss(log_prob)
+            out["alpha"] = self._alpha.expand(log_prob.shape) if self.reduction == "none" else self._alpha
+            out["entropy"] = self._reduce_diagnostic(-log_prob)
+        batch_size = tensordict.batch_size if self.reduction == "none" else []
+        return TensorDict(out, batch_size=batch_size)
+
+    def _reduce_diagnostic(self, value: torch.Tensor) -> torch.Tensor:
+        return value if self.reduction == "none" else value.mean()
+
+    def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Eq. 10 on the eq. 11 target, summed over the critics; per element ``[*batch]`` before reduction."""
+        keys = self.tensor_keys
+        target_td = tensordict.select(*self.sample_selection.in_keys, strict=False)
+        self.sample_selection(
+            target_td,
+            value_params=self.target_value_network_params,
+            actor_params=self.target_actor_network_params,
+            alpha=self._alpha if self.entropy else None,
+        )
+        target = target_td.get(keys.value_target)
+        independent = self.sample_selection.selection == "independent"
+        if independent:
+            target = target.movedim(-2, 0)  # [N, *batch, 1]: one target per critic
+        self._check_finite(target, "the target return")
+        if self.training:
+            self.return_normalizer.update_(target)
+        observation = tensordict.get(self.critic.in_keys[0])
+        action = tensordict.get(keys.action)
+        loss = ensemble_denoising_loss(
+            self.critic, self.value_network_params, observation, action, target, per_member_targets=independent
+        ).sum(0)
+        target_mean = target.mean(0) if independent else target
+        return self._reduce_loss(loss, tensordict), {"target_return": target_mean.squeeze(-1)}
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Eq. 13 (plus the entropy term): -min_i mean_k Z_i^k(s, a), a ~ pi(.|s)."""
+        keys = self.tensor_keys
+        actor_td = tensordict.select(*self.actor_network.in_keys, strict=False).copy()
+        # LossModule runs losses in deterministic mode; eq. 13's expectation is over a ~ pi, so sample.
+        with set_exploration_type(ExplorationType.RANDOM), self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            actor_td = self.actor_network(actor_td)
+        action = actor_td.get(keys.action)
+        observation = tensordict.get(self.critic.in_keys[0])
+        samples = ensemble_sample(
+            self.critic, self.value_network_params.detach(), observation, action, self.num_samples
+        )
+        q_estimate = samples.mean(1).min(0).values.squeeze(-1)  # Eq. 13: min over critics of the MC mean
+        loss = -q_estimate
+        info = {"q_estimate": q_estimate.detach()}
+        if self.entropy:
+            log_prob = actor_td.get(keys.log_prob)
+            loss = loss + self._alpha * log_prob
+            info["log_prob"] = log_prob.detach()
+        return self._reduce_loss(loss, tensordict), info
+
+    def alpha_loss(self, log_prob: torch.Tensor) -> torch.Tensor:
+        """SAC's temperature loss; reaches ``log_alpha`` only."""
+        loss = -self.log_alpha * (log_prob + self.target_entropy)
+        return self._reduce_loss(loss)
+
+    @staticmethod
+    def _check_finite(value: torch.Tensor, what: str) -> None:
+        # A host sync, but a cheap one, and a NaN target silently poisons both critics for good.
+        if not torch.isfinite(value).all():
+            raise FloatingPointError(f"VDRLLoss: {what} is not finite (NaN or inf); check rewards and observations.")
+
+    # ----------------------------------------------------------------------------- estimates
+    @torch.no_grad()
+    def q_estimate(
+        self, observation: torch.Tensor, action: torch.Tensor, num_samples: int = 16, *, target: bool = False
+    ) -> torch.Tensor:
+        """The estimated Q(s, a), shape ``[*batch]``: min over critics of the mean of ``num_samples`` draws."""
+        params = self.target_value_network_params if target else self.value_network_params
+        samples = ensemble_sample(self.critic, params, observation, action, num_samples)
+        return samples.mean(1).min(0).values.squeeze(-1)

@@ -1,0 +1,114 @@
+"""The DDPM variance schedule and every coefficient derived from it (paper sec. 2.3, eqs. 3-6).
+
+The three kinds follow Diffusion-QL (Wang et al., 2023), the DDPM-side ancestor the paper's
+diffusion baselines share; the paper's Figure 2 compares exactly these three:
+
+- ``"linear"``: beta_t evenly spaced from 1e-4 to 2e-2 (Ho et al., 2020).
+- ``"cosine"``: alpha_bar(t) = cos^2(((t / T) + s) / (1 + s) * pi / 2) with s = 0.008, betas clipped
+  at 0.999 (Nichol & Dhariwal, 2021). The paper's default.
+- ``"vp"``: the discretised variance-preserving SDE with beta_min = 0.1, beta_max = 10 (Song et al., 2021).
+
+Time indices are 0-based: index ``t`` in ``[0, T)`` stands for the paper's step ``t + 1``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+SCHEDULE_KINDS = ("linear", "cosine", "vp")
+
+
+def _betas(num_steps: int, kind: str) -> torch.Tensor:
+    t = torch.arange(1, num_steps + 1, dtype=torch.float64)
+    if kind == "linear":
+        return torch.linspace(1e-4, 2e-2, num_steps, dtype=torch.float64)
+    if kind == "cosine":
+        s = 0.008
+        x = torch.arange(num_steps + 1, dtype=torch.float64) / num_steps
+        alpha_bar = torch.cos((x + s) / (1 + s) * math.pi / 2) ** 2
+        alpha_bar = alpha_bar / alpha_bar[0]
+        return (1 - alpha_bar[1:] / alpha_bar[:-1]).clamp(0.0, 0.999)
+    if kind == "vp":
+        b_min, b_max = 0.1, 10.0
+        alpha = torch.exp(-b_min / num_steps - 0.5 * (b_max - b_min) * (2 * t - 1) / num_steps**2)
+        return 1 - alpha
+    raise ValueError(f"Unknown noise schedule kind {kind!r}; allowed kinds are {SCHEDULE_KINDS}.")
+
+
+class NoiseSchedule(nn.Module):
+    """Betas of a ``num_steps``-step DDPM and the coefficients of its forward and reverse processes.
+
+    Every coefficient is a float32 buffer of shape ``[num_steps]``, computed once in float64:
+
+    - ``betas``, ``alphas`` (= 1 - beta), ``alphas_cumprod`` (alpha_bar_t), ``alphas_cumprod_prev``;
+    - ``sqrt_alphas_cumprod``, ``sqrt_one_minus_alphas_cumprod``: the forward marginal q(x_t | x_0) (eq. 6);
+    - ``sqrt_recip_alphas_cumprod``, ``sqrt_recipm1_alphas_cumprod``: x_0 predicted from (x_t, eps);
+    - ``posterior_mean_coef1``, ``posterior_mean_coef2``, ``posterior_variance``,
+      ``posterior_log_variance_clipped``: the Gaussian q(x_{t-1} | x_t, x_0) the reverse step follows
+      (eq. 4, with Sigma fixed to the posterior variance, as in DDPM and Diffusion-QL).
+
+    Args:
+        num_steps: the number of diffusion steps T (the paper uses 10). Must be >= 1.
+        kind: ``"linear"``, ``"cosine"`` (default, the paper's choice) or ``"vp"``.
+
+    Examples:
+        >>> schedule = NoiseSchedule(10, "cosine")
+        >>> schedule.alphas_cumprod.shape
+        torch.Size([10])
+        >>> bool(schedule.alphas_cumprod[-1] < 1e-3)
+        True
+    """
+
+    def __init__(self, num_steps: int = 10, kind: str = "cosine") -> None:
+        super().__init__()
+        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
+            raise ValueError(f"num_steps must be an integer >= 1, got {num_steps!r}.")
+        if kind not in SCHEDULE_KINDS:
+            raise ValueError(f"Unknown noise schedule kind {kind!r}; allowed kinds are {SCHEDULE_KINDS}.")
+        self.num_steps = num_steps
+        self.kind = kind
+
+        betas = _betas(num_steps, kind)
+        alphas = 1 - betas
+        alphas_cumprod = torch.cumprod(alphas, 0)
+        alphas_cumprod_prev = torch.cat([alphas_cumprod.new_ones(1), alphas_cumprod[:-1]])
+        posterior_variance = betas * (1 - alphas_cumprod_prev) / (1 - alphas_cumprod)
+        coefficients = {
+            "betas": betas,
+            "alphas": alphas,
+            "alphas_cumprod": alphas_cumprod,
+            "alphas_cumprod_prev": alphas_cumprod_prev,
+            "sqrt_alphas_cumprod": alphas_cumprod.sqrt(),
+            "sqrt_one_minus_alphas_cumprod": (1 - alphas_cumprod).sqrt(),
+            "sqrt_recip_alphas_cumprod": alphas_cumprod.rsqrt(),
+            "sqrt_recipm1_alphas_cumprod": (1 / alphas_cumprod - 1).sqrt(),
+            "posterior_variance": posterior_variance,
+            # The first posterior variance is 0; clip its log like DDPM so exp(0.5 log var) stays finite.
+            "posterior_log_variance_clipped": posterior_variance.clamp_min(1e-20).log(),
+            "posterior_mean_coef1": betas * alphas_cumprod_prev.sqrt() / (1 - alphas_cumprod),
+            "posterior_mean_coef2": (1 - alphas_cumprod_prev) * alphas.sqrt() / (1 - alphas_cumprod),
+        }
+        for name, value in coefficients.items():
+            self.register_buffer(name, value.float())
+
+    def q_sample(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Draws x_t ~ q(x_t | x_0) (eq. 6): sqrt(alpha_bar_t) x_0 + sqrt(1 - alpha_bar_t) eps."""
+        return self.sqrt_alphas_cumprod[t] * x0 + self.sqrt_one_minus_alphas_cumprod[t] * noise
+
+    def predict_start(self, x_t: torch.Tensor, t: int, eps: torch.Tensor) -> torch.Tensor:
+        """x_0 implied by x_t and the predicted noise eps at step index t."""
+        return self.sqrt_recip_alphas_cumprod[t] * x_t - self.sqrt_recipm1_alphas_cumprod[t] * eps
+
+    def posterior_step(
+        self, x0: torch.Tensor, x_t: torch.Tensor, t: int, noise: torch.Tensor
+    ) -> torch.Tensor:
+        """One reverse step (eq. 4): a draw of x_{t-1} ~ q(x_{t-1} | x_t, x_0); the last step adds no noise."""
+        mean = self.posterior_mean_coef1[t] * x0 + self.posterior_mean_coef2[t] * x_t
+        if t == 0:
+            return mean
+        return mean + (0.5 * self.posterior_log_variance_clipped[t]).exp() * noise
+
+    def extra_repr(self) -> str:
+        return f"num_steps={self.num_steps}, kind={self.kind!r}"

@@ -1,0 +1,129 @@
+"""The sample-selection target of double value diffusion (eq. 11):
+
+    T^pi Z(s, a) = r + gamma (1 - terminated) [ min_i Z_i(s', a') - alpha log pi'(a' | s') ],
+    a' ~ pi'(. | s') the target policy, Z_i(s', a') one sample of the i-th *target* critic.
+
+The entropy term is not in the paper; it is DSAC-T's soft target and is present only when the loss
+passes an ``alpha``. Bootstrapping uses ``terminated``, not ``done``: a time-limit truncation still
+bootstraps from s'. The discounting itself is TorchRL's TD(0) value estimator.
+"""
+from __future__ import annotations
+
+from contextlib import nullcontext
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives.value import TD0Estimator, ValueEstimatorBase
+
+from .critic import DiffusionCritic
+from .ensemble import ensemble_sample
+
+SELECTION_RULES = ("min", "mean", "independent")
+
+
+class SampleSelectionTarget(TensorDictModuleBase):
+    """Computes the bootstrapped target return of eq. 11 and writes it to ``value_target_key``.
+
+    Args:
+        actor_network: the policy module; it must write ``action_key`` (and ``log_prob_key`` when
+            ``alpha`` is used). It is called on the ``"next"`` sub-tensordict, in random exploration mode.
+        value_network: the :class:`DiffusionCritic` that gives the structure of the target critics.
+
+    Keyword Args:
+        selection: ``"min"`` (the paper): the lower of the N target samples; ``"mean"``: their average
+            (an ablation without sample selection); ``"independent"``: each critic bootstraps from its
+            own target sample, written with shape ``[*batch, N, 1]``.
+        value_estimator: the TorchRL estimator that discounts; defaults to TD(0) with gamma = 0.99.
+        action_key, log_prob_key, value_key, value_target_key: tensordict keys. ``value_key`` is where the
+            selected next-state value is handed to the estimator.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule
+        >>> critics = [DiffusionCritic(DenoisingMLP(3, 2, (32, 32)), NoiseSchedule(10)) for _ in range(2)]
+        >>> actor = TensorDictModule(torch.nn.Linear(3, 2), ["observation"], ["action"])
+        >>> params = TensorDict.from_modules(*[c.denoiser for c in critics])
+        >>> data = TensorDict({"next": {"observation": torch.randn(4, 3), "reward": torch.ones(4, 1),
+        ...     "done": torch.zeros(4, 1, dtype=torch.bool), "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
+        >>> SampleSelectionTarget(actor, critics[0])(data, value_params=params)["value_target"].shape
+        torch.Size([4, 1])
+    """
+
+    def __init__(
+        self,
+        actor_network: TensorDictModuleBase,
+        value_network: DiffusionCritic,
+        *,
+        selection: str = "min",
+        value_estimator: ValueEstimatorBase | None = None,
+        action_key: NestedKey = "action",
+        log_prob_key: NestedKey = "action_log_prob",
+        value_key: NestedKey = "state_value",
+        value_target_key: NestedKey = "value_target",
+    ) -> None:
+        super().__init__()
+        if selection not in SELECTION_RULES:
+            raise ValueError(f"Unknown selection rule {selection!r}; allowed rules are {SELECTION_RULES}.")
+        self.selection = selection
+        self.actor_network = actor_network
+        self.value_network = value_network
+        self.value_estimator = value_estimator if value_estimator is not None else TD0Estimator(gamma=0.99, value_network=None)
+        self.action_key = action_key
+        self.log_prob_key = log_prob_key
+        self.value_target_key = value_target_key
+        self.value_estimator.set_keys(value=value_key)
+        self.out_keys = [value_target_key]
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = self.value_estimator.tensor_keys
+        observation_key = self.value_network.in_keys[0]
+        next_keys = {*self.actor_network.in_keys, observation_key, keys.reward, keys.done, keys.terminated}
+        return [("next", key) for key in next_keys]
+
+    def select(self, next_samples: torch.Tensor) -> torch.Tensor:
+        """Applies the selection rule to ``[N, *batch, 1]`` samples (eq. 11 for ``"min"``)."""
+        if self.selection == "min":
+            return next_samples.min(0).values
+        if self.selection == "mean":
+            return next_samples.mean(0)
+        return next_samples
+
+    @torch.no_grad()
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        value_params: TensorDictBase,
+        actor_params: TensorDictBase | None = None,
+        alpha: torch.Tensor | None = None,
+    ) -> TensorDictBase:
+        """Writes the target to ``tensordict[value_target_key]`` and returns ``tensordict``.
+
+        Args:
+            value_params: the N target critics' denoiser weights, stacked along dim 0.
+            actor_params: the target policy's weights (``None``: the actor module as it is).
+            alpha: the entropy temperature of the soft target; ``None`` leaves the entropy term out.
+        """
+        next_td = tensordict.get("next").select(*self.actor_network.in_keys, strict=False).copy()
+        params_context = actor_params.to_module(self.actor_network, preserve_module_state=False) if actor_params is not None else nullcontext()
+        # a' ~ pi'(. | s'): the paper samples the next action (a' ~ pi_phi-bar), so exploration is on.
+        with set_exploration_type(ExplorationType.RANDOM), params_context:
+            next_td = self.actor_network(next_td)
+        next_observation = tensordict.get(("next", self.value_network.in_keys[0]))
+        next_action = next_td.get(self.action_key)
+        next_samples = ensemble_sample(self.value_network, value_params, next_observation, next_action)[:, 0]
+        next_value = self.select(next_samples)  # Eq. 11: sample selection
+        if alpha is not None:
+            next_value = next_value - alpha * next_td.get(self.log_prob_key).unsqueeze(-1)
+        if self.selection == "independent":
+            expanded = tensordict.expand(next_value.shape[0], *tensordict.batch_size)
+            target = self.value_estimator.value_estimate(expanded, next_value=next_value).movedim(0, -2)
+        else:
+            target = self.value_estimator.value_estimate(tensordict, next_value=next_value)
+        tensordict.set(self.value_target_key, target)
+        return tensordict
