@@ -1,0 +1,7 @@
+# VDRLLoss options (see torchrl_vdrl/loss.py); "paper" marks the paper's choice, the rest are ours.
+name: vdrl
+num_value_nets: 2      # paper: double value diffusion
+selection: min         # paper: eq. 11 sample selection (mean | independent for ablations)
+num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
+entropy: true          # ours (DSAC-T): SAC entropy term, automatic temperature, target entropy -|A|
+alpha_init: 1.0        # ours

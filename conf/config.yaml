@@ -1,0 +1,64 @@
+# VDRL on MuJoCo. Paper values (Hu et al., Table 3) are marked "paper"; every other default is ours.
+defaults:
+  - env: Walker2d
+  - algo: vdrl
+  - _self_
+
+seed: 0                        # paper seeds: 0, 50, 100, 200
+device: auto                   # ours: cuda when present, else cpu
+resume: null                   # a run directory to continue from its latest checkpoint
+compile: false                 # ours: torch.compile the update() closure
+
+collector:
+  total_frames: 800_000        # paper: n_iteration 8e5 environment steps
+  init_random_frames: 10_000   # ours: uniform random actions before learning starts
+  frames_per_batch: 1_000      # ours: environment steps between two rounds of updates
+
+replay_buffer:
+  capacity: 1_000_000          # paper: buffer_size
+  batch_size: 256              # paper: batch_size
+  on_disk: false               # ours: memory-map the buffer under the run directory
+
+optim:
+  utd_ratio: 1.0               # ours: gradient updates per environment step (the paper does one)
+  actor_lr: 3.0e-4             # paper: lr_phi
+  critic_lr: 3.0e-4            # paper: lr_theta
+  alpha_lr: 3.0e-4             # ours: SAC's temperature learning rate
+  tau: 0.005                   # paper: target momentum, critics and policy
+  gamma: 0.99                  # paper: discount
+
+network:
+  actor_cells: [256, 256]      # paper: 2 hidden layers of 256
+  actor_activation: gelu       # paper: Activation_pi
+  critic_cells: [256, 256]     # paper: 2 hidden layers of 256
+  critic_activation: mish      # paper: Activation_Z
+
+diffusion:
+  steps: 10                    # paper: T
+  schedule: cosine             # paper: cosine (linear and vp for the Figure 2 ablation)
+  time_embed_dim: 16           # ours (Diffusion-QL)
+  clip_denoised: 5.0           # ours: clamp of the predicted x_0, in target standard deviations
+  normalize_returns: true      # ours: diffuse (Z - running mean) / running std of the targets
+  normalizer_momentum: 0.01    # ours
+
+eval:
+  interval: 10_000             # paper: evaluate_cycle
+  episodes: 10                 # paper: ten episodes per evaluation
+  q_samples: 16                # ours: Monte-Carlo draws per critic for the Q estimate of the bias metric
+  tail_tolerance: 0.01         # ours: drop states whose missing truncated tail weighs more than this
+
+checkpoint:
+  interval: 50_000             # ours: frames between checkpoints
+  keep: 2                      # ours: checkpoints kept
+
+logger:
+  exp_name: vdrl
+
+hydra:
+  run:
+    dir: outputs/${env.label}/${algo.name}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${env.label}_${algo.name}_seed${seed}_${hydra.job.num}
+  job:
+    chdir: false

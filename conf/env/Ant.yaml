@@ -1,0 +1,3 @@
+# gymnasium task
+label: Ant
+name: Ant-v5

@@ -1,0 +1,3 @@
+# gymnasium task
+label: HalfCheetah
+name: HalfCheetah-v5

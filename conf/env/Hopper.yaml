@@ -1,0 +1,3 @@
+# gymnasium task
+label: Hopper
+name: Hopper-v5

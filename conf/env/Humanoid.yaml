@@ -1,0 +1,3 @@
+# gymnasium task
+label: Humanoid
+name: Humanoid-v5

@@ -1,0 +1,3 @@
+# gymnasium task
+label: InvertedDoublePendulum
+name: InvertedDoublePendulum-v5

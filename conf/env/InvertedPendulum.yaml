@@ -1,0 +1,3 @@
+# gymnasium task
+label: InvertedPendulum
+name: InvertedPendulum-v5

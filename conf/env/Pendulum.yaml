@@ -1,0 +1,3 @@
+# gymnasium task
+label: Pendulum
+name: Pendulum-v1

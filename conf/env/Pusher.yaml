@@ -1,0 +1,3 @@
+# gymnasium task
+label: Pusher
+name: Pusher-v5

@@ -1,0 +1,3 @@
+# gymnasium task
+label: Swimmer
+name: Swimmer-v5

@@ -1,0 +1,3 @@
+# gymnasium task
+label: Walker2d
+name: Walker2d-v5

@@ -1,0 +1,118 @@
+"""Drives the real script, recipes/vdrl.py, through Hydra in subprocesses."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "vdrl.py"
+TINY = [
+    "env=Pendulum",
+    "collector.total_frames=400",
+    "collector.init_random_frames=100",
+    "collector.frames_per_batch=100",
+    "eval.interval=200",
+    "eval.episodes=1",
+    "checkpoint.interval=200",
+    "network.actor_cells=[16,16]",
+    "network.critic_cells=[16,16]",
+    "replay_buffer.capacity=2000",
+    "diffusion.steps=3",
+]
+
+
+def run_recipe(args, cwd, **kwargs):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RL_WARNINGS": "False"}
+    return subprocess.run([sys.executable, str(RECIPE), *args], cwd=cwd, env=env, capture_output=True, text=True, **kwargs)
+
+
+def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of every event file under run_dir/tb, as (step, value) sorted by step."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    for events in sorted((run_dir / "tb").glob("events.*")):
+        acc = EventAccumulator(str(events))
+        acc.Reload()
+        for tag in acc.Tags()["scalars"]:
+            out.setdefault(tag, []).extend((e.step, e.value) for e in acc.Scalars(tag))
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def only_run_dir(root: Path) -> Path:
+    dirs = [p.parent for p in root.rglob("config.yaml") if p.parent.name != ".hydra"]
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+def test_smoke_run_writes_curves_config_and_checkpoint(tmp_path):
+    result = run_recipe(TINY, tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_dir = only_run_dir(tmp_path / "outputs")
+    logged = scalars(run_dir)
+    for tag in ("eval/return_mean", "eval/return_std", "eval/q_bias", "train/loss_value", "train/loss_actor",
+                "train/alpha", "train/q_estimate", "time/fps", "time/update_ms"):
+        assert tag in logged, tag
+    assert [step for step, _ in logged["eval/return_mean"]] == [200, 400]
+    assert "Pendulum-v1" in (run_dir / "config.yaml").read_text()
+    assert (run_dir / "version.txt").read_text().startswith("torchrl-vdrl")
+    assert (run_dir / "checkpoints" / "step_000000000400" / "state.pt").exists()
+
+
+def test_multirun_of_two_seeds_gives_two_run_dirs(tmp_path):
+    result = run_recipe(["-m", "seed=0,1", *TINY, "collector.total_frames=200", "eval.interval=200"], tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_dirs = sorted(p.parent for p in (tmp_path / "multirun").rglob("config.yaml") if p.parent.name != ".hydra")
+    assert len(run_dirs) == 2
+    seeds = sorted(next(line for line in (d / "config.yaml").read_text().splitlines() if line.startswith("seed:")) for d in run_dirs)
+    assert seeds == ["seed: 0", "seed: 1"]
+    for run_dir in run_dirs:
+        assert "eval/return_mean" in scalars(run_dir)
+
+
+def test_kill_and_resume_continues_the_curve(tmp_path):
+    args = [*TINY, "collector.total_frames=800", "checkpoint.interval=200", "eval.interval=100"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RL_WARNINGS": "False"}
+    process = subprocess.Popen([sys.executable, str(RECIPE), *args], cwd=tmp_path, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    first = None
+    while time.time() < deadline and process.poll() is None:
+        found = list((tmp_path / "outputs").rglob("step_000000000200"))
+        if found:
+            first = found[0]
+            break
+        time.sleep(0.2)
+    assert first is not None, "no first checkpoint was written"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    run_dir = first.parents[1]
+    killed_steps = {step for step, _ in scalars(run_dir)["eval/return_mean"]}
+    assert max(killed_steps) < 800, "the run finished before it was killed; the test needs a longer run"
+
+    result = run_recipe([*args, f"resume={run_dir}"], tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "Resumed from" in result.stdout
+    events = sorted((run_dir / "tb").glob("events.*"))
+    assert len(events) == 2  # the resumed run appends a second event file to the same curve
+    resumed = EventAccumulator(str(events[-1]))
+    resumed.Reload()
+    resumed_steps = [e.step for e in resumed.Scalars("eval/return_mean")]
+    checkpoint_frames = int(max(p.name for p in (run_dir / "checkpoints").iterdir() if p.name.startswith("step_"))[5:])
+    assert checkpoint_frames == 800  # reached its planned end
+    assert min(resumed_steps) > 200 and max(resumed_steps) == 800  # continued, not restarted
+
+
+def test_resume_without_checkpoint_is_refused(tmp_path):
+    result = run_recipe([*TINY, f"resume={tmp_path / 'nothing'}"], tmp_path)
+    assert result.returncode != 0
+    assert "no checkpoint" in result.stderr
+
+
+def test_unknown_env_lists_the_names(tmp_path):
+    result = run_recipe(["env=Walker3d"], tmp_path)
+    assert result.returncode != 0
+    assert "Walker3d" in result.stderr and "Walker2d" in result.stderr and "Hopper" in result.stderr

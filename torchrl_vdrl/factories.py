@@ -1,0 +1,156 @@
+"""Everything the recipe builds, from a config: env, networks, loss, data pipeline, optimisers.
+
+The functions read attribute-style configs (Hydra's ``DictConfig`` or any namespace) and import no
+Hydra themselves. The config layout is documented in ``conf/config.yaml`` and the README.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, InitTracker, RewardSum, StepCounter, TransformedEnv
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+from torchrl.objectives import SoftUpdate
+
+from .critic import DiffusionCritic
+from .denoiser import DenoisingMLP
+from .loss import VDRLLoss
+from .normalization import ReturnNormalizer
+from .schedule import NoiseSchedule
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "gelu": nn.GELU,
+    "mish": nn.Mish,
+    "relu": nn.ReLU,
+    "silu": nn.SiLU,
+    "tanh": nn.Tanh,
+}
+
+
+def activation_class(name: str) -> type[nn.Module]:
+    try:
+        return ACTIVATIONS[name.lower()]
+    except KeyError:
+        raise ValueError(f"Unknown activation {name!r}; allowed: {sorted(ACTIVATIONS)}.") from None
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` is CUDA when present, else CPU; ``"cuda"`` without CUDA is an error, not a silent CPU run."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={name!r} was asked for, but this machine has no CUDA device; use device=cpu or auto.")
+    return device
+
+
+def make_env(cfg: Any, seed: int, device: torch.device | str = "cpu") -> TransformedEnv:
+    """A gymnasium task through TorchRL's ``GymEnv`` with the usual transforms.
+
+    ``RewardSum`` gives the episode return, ``StepCounter`` the step index (used by the value-bias
+    metric), ``InitTracker`` marks episode starts, ``DoubleToFloat`` casts MuJoCo's float64 observations.
+    """
+    env = GymEnv(cfg.env.name, device=device)
+    env = TransformedEnv(env, Compose(InitTracker(), StepCounter(), DoubleToFloat(), RewardSum()))
+    env.set_seed(seed)
+    return env
+
+
+def _dims(env: EnvBase) -> tuple[int, int]:
+    return env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+
+
+def make_actor(cfg: Any, env: EnvBase, device: torch.device) -> ProbabilisticActor:
+    """The paper's policy: a tanh-Gaussian whose mean and scale come from a 2x256 GeLU MLP."""
+    obs_dim, act_dim = _dims(env)
+    net = nn.Sequential(
+        MLP(
+            in_features=obs_dim,
+            out_features=2 * act_dim,
+            num_cells=list(cfg.network.actor_cells),
+            activation_class=activation_class(cfg.network.actor_activation),
+            device=device,
+        ),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
+    spec = env.full_action_spec_unbatched.to(device)
+    return ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec["action"].space.low, "high": spec["action"].space.high},
+        return_log_prob=True,
+    )
+
+
+def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic:
+    obs_dim, act_dim = _dims(env)
+    diffusion = cfg.diffusion
+    critic = DiffusionCritic(
+        DenoisingMLP(
+            obs_dim,
+            act_dim,
+            num_cells=tuple(cfg.network.critic_cells),
+            activation=activation_class(cfg.network.critic_activation),
+            time_embed_dim=diffusion.time_embed_dim,
+        ),
+        NoiseSchedule(diffusion.steps, diffusion.schedule),
+        normalizer=ReturnNormalizer(momentum=diffusion.normalizer_momentum, enabled=diffusion.normalize_returns),
+        clip_denoised=diffusion.clip_denoised,
+    )
+    return critic.to(device)
+
+
+def make_loss(cfg: Any, actor: ProbabilisticActor, critic: DiffusionCritic) -> tuple[VDRLLoss, SoftUpdate]:
+    algo = cfg.algo
+    loss = VDRLLoss(
+        actor,
+        critic,
+        num_value_nets=algo.num_value_nets,
+        selection=algo.selection,
+        num_samples=algo.num_samples,
+        entropy=algo.entropy,
+        alpha_init=algo.alpha_init,
+        gamma=cfg.optim.gamma,
+    )
+    return loss, SoftUpdate(loss, tau=cfg.optim.tau)
+
+
+def make_optimizers(cfg: Any, loss: VDRLLoss) -> dict[str, torch.optim.Optimizer]:
+    optim = cfg.optim
+    optimizers = {
+        "actor": torch.optim.Adam(loss.actor_network_params.values(True, True), lr=optim.actor_lr),
+        "critic": torch.optim.Adam(
+            [p for p in loss.value_network_params.values(True, True) if p.requires_grad], lr=optim.critic_lr
+        ),
+    }
+    if loss.entropy:
+        optimizers["alpha"] = torch.optim.Adam([loss.log_alpha], lr=optim.alpha_lr)
+    return optimizers
+
+
+def make_replay_buffer(cfg: Any, device: torch.device, scratch_dir: str | None = None) -> TensorDictReplayBuffer:
+    """A uniform buffer on the training device; ``replay_buffer.on_disk`` memory-maps it under the run dir."""
+    rb = cfg.replay_buffer
+    if rb.on_disk:
+        storage = LazyMemmapStorage(rb.capacity, scratch_dir=scratch_dir, device=device)
+    else:
+        storage = LazyTensorStorage(rb.capacity, device=device)
+    return TensorDictReplayBuffer(storage=storage, batch_size=rb.batch_size)
+
+
+def make_collector(cfg: Any, actor: ProbabilisticActor, total_frames: int, init_random_frames: int, seed: int, device: torch.device) -> Collector:
+    return Collector(
+        lambda: make_env(cfg, seed),
+        actor,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=total_frames,
+        init_random_frames=init_random_frames,
+        device=device,
+        storing_device=device,
+    )
