@@ -116,3 +116,26 @@ def test_unknown_env_lists_the_names(tmp_path):
     result = run_recipe(["env=Walker3d"], tmp_path)
     assert result.returncode != 0
     assert "Walker3d" in result.stderr and "Walker2d" in result.stderr and "Hopper" in result.stderr
+
+
+def test_vdrl_learns_inverted_pendulum(tmp_path):
+    """3 000 frames of VDRL on InvertedPendulum-v5 (small nets, T = 5, larger learning rates, ~70 s on 2 cores).
+
+    Reference policies measured on this task: uniform random actions return 5.1 +- 3.5 per episode (max 22
+    over 300 episodes; the mean of 5 random episodes never exceeded 14.4 in 1e5 bootstrap draws); the
+    zero action returns 26.2 (the pole falls slowly on its own). We require the best 5-episode evaluation
+    after 1 500 frames (the paper's Table 1 metric is the best mean evaluation) to exceed 60: more than
+    twice the zero-action policy and four times anything a random policy reaches. Measured: 95.
+    """
+    args = [
+        "env=InvertedPendulum", "collector.total_frames=3000", "collector.init_random_frames=500",
+        "collector.frames_per_batch=250", "eval.interval=500", "eval.episodes=5", "checkpoint.interval=100000",
+        "network.actor_cells=[32,32]", "network.critic_cells=[32,32]", "diffusion.steps=5",
+        "replay_buffer.batch_size=128", "algo.alpha_init=0.1", "optim.actor_lr=1e-3", "optim.critic_lr=1e-3",
+        "optim.alpha_lr=1e-3",
+    ]
+    result = run_recipe(args, tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    returns = dict(scalars(only_run_dir(tmp_path / "outputs"))["eval/return_mean"])
+    assert returns[500] < 30  # just after the random warm-up: no better than doing nothing
+    assert max(value for step, value in returns.items() if step >= 1500) > 60, returns
