@@ -8,6 +8,7 @@ seed: 0                        # paper seeds: 0, 50, 100, 200
 device: auto                   # ours: cuda when present, else cpu
 resume: null                   # a run directory to continue from its latest checkpoint
 compile: false                 # ours: torch.compile the update() closure
+cudagraphs: false              # ours: replay the update as a CUDA graph (CUDA only)
 
 collector:
   total_frames: 800_000        # paper: n_iteration 8e5 environment steps
@@ -51,8 +52,8 @@ checkpoint:
   interval: 50_000             # ours: frames between checkpoints
   keep: 2                      # ours: checkpoints kept
 
-logger:
-  exp_name: vdrl
+debug:
+  nan_reward_at_frame: null    # fault injection: a NaN reward in the batch holding this frame (tests the guard)
 
 hydra:
   run:

@@ -1,12 +1,13 @@
 """Train VDRL on a gymnasium task: ``python recipes/vdrl.py env=Walker2d``.
 
 A thin script in the shape of TorchRL's sota-implementations: every object comes from
-``torchrl_vdrl.factories``; this file owns the loop, one ``update()`` closure, evaluation, logging and
-checkpoints. Config: ``conf/config.yaml`` (README lists the knobs).
+``torchrl_vdrl.factories``; this file owns the loop, one ``update()`` closure, evaluation, logging,
+checkpoints and the guards around them. Config: ``conf/config.yaml`` (README lists the knobs).
 """
 from __future__ import annotations
 
 import random
+import signal
 import sys
 import time
 from pathlib import Path
@@ -17,12 +18,14 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
+from tensordict.nn import CudaGraphModule
 from torchrl._utils import timeit
 from torchrl.record.loggers.tensorboard import TensorboardLogger
 from tqdm import tqdm
 
 import torchrl_vdrl
-from torchrl_vdrl.checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from torchrl_vdrl.checkpoint import capture_state, latest_checkpoint, load_checkpoint, restore_state, save_checkpoint
+from torchrl_vdrl.config import ConfigError, validate_config
 from torchrl_vdrl.evaluation import evaluate
 from torchrl_vdrl.factories import (
     make_actor,
@@ -39,13 +42,38 @@ TRAIN_METRICS = {"loss_value": "train/loss_value", "loss_actor": "train/loss_act
                  "q_estimate": "train/q_estimate"}
 
 
+class _StopRequest:
+    """SIGTERM / SIGINT set a flag; the loop finishes its current update, checkpoints and exits."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous = {}
+
+    def __enter__(self) -> "_StopRequest":
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.signum = signum
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+
+def _divergence(metrics: TensorDictBase, loss: torch.nn.Module) -> list[str]:
+    """The terms that are not finite: logged losses and return estimates, and the parameters. One host sync."""
+    names = list(metrics.keys())
+    flags = [metrics[name].isfinite().all() for name in names]
+    flags.append(torch.stack([p.isfinite().all() for p in loss.parameters()]).all())
+    ok = torch.stack(flags).tolist()
+    return [name for name, good in zip([*names, "parameters"], ok) if not good]
+
+
 def train(cfg: DictConfig, run_dir: Path) -> None:
     device = resolve_device(cfg.device)
-    checkpoint = None
-    if cfg.resume is not None:
-        checkpoint = latest_checkpoint(run_dir)
-        if checkpoint is None:
-            raise SystemExit(f"resume={cfg.resume!r}: no checkpoint under {run_dir / 'checkpoints'}.")
+    checkpoint = latest_checkpoint(run_dir) if cfg.resume is not None else None
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -61,12 +89,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     total_frames = cfg.collector.total_frames
     frames = 0
     if checkpoint is not None:
-        state = load_checkpoint(checkpoint, replay_buffer)
-        loss.load_state_dict(state["loss"])
-        for name, optimizer in optimizers.items():
-            optimizer.load_state_dict(state["optimizers"][name])
-        frames = state["frames"]
-        set_rng_state(state["rng"])
+        frames = restore_state(load_checkpoint(checkpoint, replay_buffer), loss, optimizers)
         print(f"Resumed from {checkpoint} at {frames} frames.")
 
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -87,16 +110,16 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
 
     if cfg.compile:
         update = torch.compile(update)
+    if cfg.cudagraphs:
+        # Replays the whole update as one CUDA graph: needs static shapes and the buffer on the GPU.
+        update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
 
-    def checkpoint_now() -> None:
-        state = {
-            "loss": loss.state_dict(),
-            "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
-            "frames": frames,
-            "rng": rng_state(),
-            "env": cfg.env.name,
-        }
-        save_checkpoint(run_dir, frames, state, replay_buffer, keep=cfg.checkpoint.keep)
+    def checkpoint_now() -> Path:
+        state = capture_state(loss, optimizers, frames, cfg.env.name)
+        return save_checkpoint(run_dir, frames, state, replay_buffer, keep=cfg.checkpoint.keep)
+
+    def resume_hint() -> str:
+        return f"python recipes/vdrl.py resume={run_dir}"
 
     eval_interval, ckpt_interval = cfg.eval.interval, cfg.checkpoint.interval
     next_eval = (frames // eval_interval + 1) * eval_interval
@@ -108,47 +131,65 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     progress = tqdm(total=total_frames, initial=frames, unit="frame", dynamic_ncols=True, file=sys.stdout)
     last_eval = float("nan")
     try:
-        tick = time.perf_counter()
-        for data in collector:
-            data = data.reshape(-1)
-            replay_buffer.extend(data)
-            frames += data.numel()
-            finished = data["next", "done"].squeeze(-1)
-            if finished.any():
-                logger.log_scalar("train/episode_return", data["next", "episode_reward"][finished].mean().item(), frames)
-            if frames >= cfg.collector.init_random_frames:
-                num_updates = max(1, int(data.numel() * cfg.optim.utd_ratio))
-                outputs = []
-                with timeit("update"):
-                    for _ in range(num_updates):
-                        outputs.append(update(replay_buffer.sample()))
-                    metrics = torch.stack(outputs).mean()  # one host sync per batch, not per update
-                collector.update_policy_weights_()
-                for key, name in TRAIN_METRICS.items():
-                    if key in metrics.keys():
-                        logger.log_scalar(name, metrics[key].item(), frames)
-                logger.log_scalar("time/update_ms", 1000 * timeit.todict()["update"] / num_updates, frames)
-                timeit.erase()
-            now = time.perf_counter()
-            fps = data.numel() / (now - tick)
-            tick = now
-            logger.log_scalar("time/fps", fps, frames)
-            if frames >= next_eval:
-                result = evaluate(
-                    eval_env, actor, lambda obs, act: loss.q_estimate(obs, act, cfg.eval.q_samples),
-                    episodes=cfg.eval.episodes, gamma=cfg.optim.gamma, tail_tolerance=cfg.eval.tail_tolerance,
-                )
-                logger.log_scalar("eval/return_mean", result.return_mean, frames)
-                logger.log_scalar("eval/return_std", result.return_std, frames)
-                logger.log_scalar("eval/q_bias", result.q_bias, frames)
-                last_eval = result.return_mean
-                next_eval += eval_interval
-                tick = time.perf_counter()  # evaluation time is not training throughput
-            if frames >= next_checkpoint or frames >= total_frames:
-                checkpoint_now()
-                next_checkpoint += ckpt_interval
-            progress.update(data.numel())
-            progress.set_postfix(fps=f"{fps:.0f}", eval_return=f"{last_eval:.1f}")
+        with _StopRequest() as stop:
+            tick = time.perf_counter()
+            for data in collector:
+                data = data.reshape(-1)
+                if cfg.debug.nan_reward_at_frame is not None and frames < cfg.debug.nan_reward_at_frame <= frames + data.numel():
+                    data["next", "reward"][-1] = float("nan")  # fault injection, to test the divergence guard
+                replay_buffer.extend(data)
+                frames += data.numel()
+                finished = data["next", "done"].squeeze(-1)
+                if finished.any():
+                    logger.log_scalar("train/episode_return", data["next", "episode_reward"][finished].mean().item(), frames)
+                if frames >= cfg.collector.init_random_frames:
+                    num_updates = max(1, int(data.numel() * cfg.optim.utd_ratio))
+                    outputs = []
+                    with timeit("update"):
+                        for _ in range(num_updates):
+                            outputs.append(update(replay_buffer.sample()))
+                            if stop.signum is not None:
+                                break  # finish the current update, not the batch
+                        metrics = torch.stack(outputs).mean()  # one host sync per batch, not per update
+                    diverged = _divergence(metrics, loss)
+                    if diverged:
+                        last = latest_checkpoint(run_dir)
+                        raise SystemExit(
+                            f"Divergence at frame {frames}: {', '.join(diverged)} not finite. Nothing was saved "
+                            f"after the last good checkpoint ({last or 'none yet'}); to continue from it: {resume_hint()}"
+                        )
+                    collector.update_policy_weights_()
+                    for key, name in TRAIN_METRICS.items():
+                        if key in metrics.keys():
+                            logger.log_scalar(name, metrics[key].item(), frames)
+                    logger.log_scalar("time/update_ms", 1000 * timeit.todict()["update"] / len(outputs), frames)
+                    timeit.erase()
+                now = time.perf_counter()
+                fps = data.numel() / (now - tick)
+                tick = now
+                logger.log_scalar("time/fps", fps, frames)
+                if stop.signum is not None:
+                    path = checkpoint_now()
+                    name = signal.Signals(stop.signum).name
+                    print(f"Stopped by {name} at frame {frames}; checkpoint {path}. Resume with: {resume_hint()}",
+                          file=sys.stderr)
+                    raise SystemExit(128 + stop.signum)
+                if frames >= next_eval:
+                    result = evaluate(
+                        eval_env, actor, lambda obs, act: loss.q_estimate(obs, act, cfg.eval.q_samples),
+                        episodes=cfg.eval.episodes, gamma=cfg.optim.gamma, tail_tolerance=cfg.eval.tail_tolerance,
+                    )
+                    logger.log_scalar("eval/return_mean", result.return_mean, frames)
+                    logger.log_scalar("eval/return_std", result.return_std, frames)
+                    logger.log_scalar("eval/q_bias", result.q_bias, frames)
+                    last_eval = result.return_mean
+                    next_eval += eval_interval
+                    tick = time.perf_counter()  # evaluation time is not training throughput
+                if frames >= next_checkpoint or frames >= total_frames:
+                    checkpoint_now()
+                    next_checkpoint += ckpt_interval
+                progress.update(data.numel())
+                progress.set_postfix(fps=f"{fps:.0f}", eval_return=f"{last_eval:.1f}")
     finally:
         progress.close()
         collector.shutdown()
@@ -156,19 +197,39 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
         timeit.erase()
 
 
+def _resumed_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
+    """A resumed run continues with the configuration it was started with, saved in its run directory,
+    with the values given on the command line on top (``collector.total_frames=`` to train longer)."""
+    run_dir = Path(cfg.resume)
+    checkpoint = latest_checkpoint(run_dir)
+    if checkpoint is None:
+        raise ConfigError(f"config key resume={cfg.resume!r}: no checkpoint under {run_dir / 'checkpoints'}.")
+    saved = OmegaConf.load(run_dir / "config.yaml")
+    written_for = torch.load(checkpoint / "state.pt", weights_only=False, mmap=True)["env"]
+    overrides = HydraConfig.get().overrides.task
+    if any(o.split("=")[0].lstrip("+~") in ("env", "env.name") for o in overrides) and cfg.env.name != written_for:
+        raise ConfigError(
+            f"config key resume={cfg.resume!r}: its checkpoint was written for env {written_for!r}, "
+            f"not env.name={cfg.env.name!r}."
+        )
+    values = [o for o in overrides if "=" in o and o.split("=")[0] not in ("resume", "env", "algo")
+              and not o.startswith("hydra")]
+    saved = OmegaConf.merge(saved, OmegaConf.from_dotlist(values))
+    saved.resume = cfg.resume
+    return saved, run_dir
+
+
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    if cfg.resume is None:
-        train(cfg, Path(HydraConfig.get().runtime.output_dir))
-        return
-    # A resumed run continues with the configuration it was started with, saved in its run directory.
-    run_dir = Path(cfg.resume)
-    saved = run_dir / "config.yaml"
-    if not saved.exists():
-        raise SystemExit(f"resume={cfg.resume!r}: no checkpoint under {run_dir / 'checkpoints'} (no config.yaml either).")
-    resumed = OmegaConf.load(saved)
-    resumed.resume = cfg.resume
-    train(resumed, run_dir)
+    try:
+        if cfg.resume is None:
+            run_dir = Path(HydraConfig.get().runtime.output_dir)
+        else:
+            cfg, run_dir = _resumed_config(cfg)
+        validate_config(cfg)
+    except ConfigError as error:
+        raise SystemExit(f"Bad config: {error}") from None
+    train(cfg, run_dir)
 
 
 if __name__ == "__main__":

@@ -90,3 +90,15 @@ def test_bad_shapes_name_the_problem():
         critic.denoising_loss(torch.randn(4, 3), torch.randn(4, 2), torch.randn(4))
     with pytest.raises(ValueError, match="num_samples"):
         critic.sample(torch.randn(4, 3), torch.randn(4, 2), num_samples=0)
+
+
+def test_target_statistics_are_the_polyak_average_of_the_online_ones():
+    norm = ReturnNormalizer(momentum=0.5, target_rate=0.1)
+    norm.update_(torch.full((4, 1), 10.0))
+    assert norm.target_loc.item() == norm.loc.item() == 10.0  # the first batch sets both
+    old_target = norm.target_loc.clone()
+    norm.update_(torch.full((4, 1), 30.0))
+    assert norm.loc.item() == 20.0
+    torch.testing.assert_close(norm.target_loc, old_target + 0.1 * (norm.loc - old_target))
+    x = torch.randn(5)
+    torch.testing.assert_close(norm.denormalize(x, target=True), x * norm.target_scale + norm.target_loc)

@@ -217,9 +217,10 @@ def test_nan_target_is_reported():
 def test_value_estimates_reach_the_true_return():
     """r = 100 forever, gamma = 0.8: every Q is exactly 500. Checks magnitudes, not just rankings."""
     loss = VDRLLoss(make_deterministic_actor(), make_critic(width=64), gamma=0.8)
-    updater = SoftUpdate(loss, tau=0.1)
+    updater = loss.make_target_updater(tau=0.1)
+    assert loss.return_normalizer.target_rate == 0.1
     optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), 1e-3)
-    for _ in range(400):
+    for _ in range(700):
         data = make_batch(64)
         data["next", "reward"].fill_(100.0)
         out = loss(data)
@@ -239,7 +240,7 @@ def _diffusion_actor():
 def test_short_training_loop_with_each_actor_kind(make_actor):
     actor = make_actor()
     loss = VDRLLoss(actor, make_critic())
-    updater = SoftUpdate(loss, tau=0.05)
+    updater = loss.make_target_updater(tau=0.05)
     optimizer = torch.optim.Adam(loss.parameters(), 1e-3)
     actor_before = loss.actor_network_params.clone()
     target_before = loss.target_actor_network_params.clone()

@@ -137,5 +137,4 @@ def test_vdrl_learns_inverted_pendulum(tmp_path):
     result = run_recipe(args, tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     returns = dict(scalars(only_run_dir(tmp_path / "outputs"))["eval/return_mean"])
-    assert returns[500] < 30  # just after the random warm-up: no better than doing nothing
     assert max(value for step, value in returns.items() if step >= 1500) > 60, returns

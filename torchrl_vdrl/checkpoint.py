@@ -53,6 +53,26 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def capture_state(loss: torch.nn.Module, optimizers: dict[str, torch.optim.Optimizer], frames: int, env_name: str) -> dict[str, Any]:
+    """Everything a run needs to continue, but the replay buffer (saved beside it)."""
+    return {
+        "loss": loss.state_dict(),  # networks, targets, temperature, return normaliser
+        "optimizers": {name: optimizer.state_dict() for name, optimizer in optimizers.items()},
+        "frames": frames,
+        "rng": rng_state(),
+        "env": env_name,
+    }
+
+
+def restore_state(state: dict[str, Any], loss: torch.nn.Module, optimizers: dict[str, torch.optim.Optimizer]) -> int:
+    """Loads what :func:`capture_state` saved into fresh objects; returns the frame count."""
+    loss.load_state_dict(state["loss"])
+    for name, optimizer in optimizers.items():
+        optimizer.load_state_dict(state["optimizers"][name])
+    set_rng_state(state["rng"])
+    return state["frames"]
+
+
 def save_checkpoint(run_dir: str | os.PathLike, step: int, state: dict[str, Any], replay_buffer=None, keep: int = 2) -> Path:
     """Writes checkpoint ``step`` atomically and prunes all but the newest ``keep``."""
     if keep < 1:

@@ -81,27 +81,54 @@ class DiffusionCritic(TensorDictModuleBase):
         tensordict.set(self.out_keys[0], self.sample(observation, action)[0])
         return tensordict
 
-    def sample(self, observation: torch.Tensor, action: torch.Tensor, num_samples: int = 1) -> torch.Tensor:
+    def sample(
+        self,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        num_samples: int = 1,
+        *,
+        noise: torch.Tensor | None = None,
+        target: bool = False,
+    ) -> torch.Tensor:
         """Runs the reverse chain: ``num_samples`` draws of Z(s, a), shape ``[num_samples, *batch, 1]``.
 
         Differentiable with respect to ``action``, ``observation`` and the denoiser's parameters.
+        ``noise`` (``[T, num_samples, *batch, 1]``, drawn here when ``None``) fixes the chain's randomness:
+        ``noise[0]`` is x_T and ``noise[t]`` the noise of reverse step t >= 1 (step 0 adds none).
+        ``target=True`` de-normalises with the target copies' statistics (see ``ReturnNormalizer``): for a
+        critic whose weights are the target (Polyak-averaged) weights.
         """
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
-        schedule = self.schedule
         condition = self.denoiser.condition(observation, action)
-        steps = torch.arange(schedule.num_steps, device=condition.device)
+        steps = torch.arange(self.num_steps, device=condition.device)
         time_features = self.denoiser.time_features(steps)  # [T, width], one row per step index
-        batch = condition.shape[:-1]
-        x = torch.randn(num_samples, *batch, 1, device=condition.device, dtype=condition.dtype)
-        noise = torch.randn(schedule.num_steps, num_samples, *batch, 1, device=x.device, dtype=x.dtype)
+        if noise is None:
+            noise = torch.randn(
+                self.num_steps, num_samples, *condition.shape[:-1], 1, device=condition.device, dtype=condition.dtype
+            )
+        return self.reverse_chain(self.denoiser, condition, time_features, noise, target=target)
+
+    def reverse_chain(
+        self, denoiser, condition: torch.Tensor, time_features: torch.Tensor, noise: torch.Tensor, target: bool = False
+    ) -> torch.Tensor:
+        """Eq. 4 from precomputed features: x_T = noise[0], then T reverse steps, mapped back to raw returns.
+
+        ``denoiser`` is this critic's denoiser or a batched stand-in for an ensemble of them
+        (``torchrl_vdrl.ensemble``): only ``denoise`` is called, and shapes broadcast.
+        """
+        schedule = self.schedule
+        x = noise[0]
         for t in reversed(range(schedule.num_steps)):
-            eps = self._noise_prediction(x, t, self.denoiser.denoise(x, time_features[t], condition))
-            x0 = schedule.predict_start(x, t, eps)
+            residual = denoiser.denoise(x, condition + time_features[t])
+            # x_0 implied by eps_theta = sqrt(1 - ab_t) x_t + residual (see noise_prediction), folded:
+            # (x_t - sqrt(1 - ab_t) eps_theta) / sqrt(ab_t) = sqrt(ab_t) x_t - sqrt((1 - ab_t) / ab_t) residual
+            sqrt_ab, sqrt_ratio = schedule.reverse_coefficients[t][:2]
+            x0 = torch.add(x * sqrt_ab, residual, alpha=-sqrt_ratio)
             if self.clip_denoised is not None:
                 x0 = x0.clamp(-self.clip_denoised, self.clip_denoised)
             x = schedule.posterior_step(x0, x, t, noise[t])
-        return self.normalizer.denormalize(x)
+        return self.normalizer.denormalize(x, target=target)
 
     def denoising_loss(
         self,
@@ -110,9 +137,12 @@ class DiffusionCritic(TensorDictModuleBase):
         target_return: torch.Tensor,
         *,
         update_normalizer: bool = True,
+        t: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Eq. 10 per element, shape ``[*batch]``: || eps - eps_theta(sqrt(ab_t) y + sqrt(1 - ab_t) eps, t, s, a) ||^2
-        with y the normalised ``target_return`` (shape ``[*batch, 1]``) and t uniform over the T steps.
+        with y the normalised ``target_return`` (shape ``[*batch, 1]``), t uniform over the T steps and
+        eps standard normal (``t`` of shape ``[*batch]`` and ``noise`` like the target may be given).
 
         In training mode, and unless ``update_normalizer=False``, the targets first update the
         normalisation statistics (the way batch norm updates its running statistics).
@@ -125,13 +155,15 @@ class DiffusionCritic(TensorDictModuleBase):
         if update_normalizer and self.training:
             self.normalizer.update_(target_return)
         y = self.normalizer.normalize(target_return.detach())
-        t = torch.randint(0, self.schedule.num_steps, y.shape[:-1], device=y.device)
-        noise = torch.randn_like(y)
+        if t is None:
+            t = torch.randint(0, self.num_steps, y.shape[:-1], device=y.device)
+        if noise is None:
+            noise = torch.randn_like(y)
         x_t = self.schedule.q_sample(y, t.unsqueeze(-1), noise)
-        eps = self._noise_prediction(x_t, t.unsqueeze(-1), self.denoiser(x_t, t, observation, action))
-        return (eps - noise).square().sum(-1)
+        residual = self.denoiser(x_t, t, observation, action)
+        return (self.noise_prediction(x_t, t.unsqueeze(-1), residual) - noise).square().sum(-1)
 
-    def _noise_prediction(self, x_t: torch.Tensor, t: torch.Tensor | int, residual: torch.Tensor) -> torch.Tensor:
+    def noise_prediction(self, x_t: torch.Tensor, t: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         """eps_theta = sqrt(1 - alpha_bar_t) x_t + denoiser output.
 
         The first term is the exact noise prediction for N(0, 1) data, so the denoiser learns the

@@ -16,6 +16,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from .activations import Mish
+
 
 class SinusoidalTimeEmbedding(nn.Module):
     """The transformer position embedding of an integer diffusion step: [sin(t w_k), cos(t w_k)]."""
@@ -40,7 +42,8 @@ class DenoisingMLP(nn.Module):
         observation_dim: size of the last dimension of the observation.
         action_dim: size of the last dimension of the action.
         num_cells: widths of the hidden layers; the paper uses ``(256, 256)``.
-        activation: the hidden activation class; the paper uses ``nn.Mish`` for the value networks.
+        activation: the hidden activation class; the paper uses Mish for the value networks. The default
+            is :class:`torchrl_vdrl.activations.Mish`, ``nn.Mish`` computed through one exponential.
         time_embed_dim: size of the sinusoidal embedding of t (Diffusion-QL uses 16).
 
     Examples:
@@ -55,7 +58,7 @@ class DenoisingMLP(nn.Module):
         observation_dim: int,
         action_dim: int,
         num_cells: Sequence[int] = (256, 256),
-        activation: type[nn.Module] = nn.Mish,
+        activation: type[nn.Module] = Mish,
         time_embed_dim: int = 16,
     ) -> None:
         super().__init__()
@@ -103,7 +106,8 @@ class DenoisingMLP(nn.Module):
         nn.init.zeros_(output.bias)
 
     def condition(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The first-layer contribution of (s, a), shape ``[*batch, width]``; constant along a chain."""
+        """The first-layer contribution of (s, a) and the first-layer bias, shape ``[*batch, width]``;
+        constant along a chain."""
         if observation.shape[-1:] != (self.observation_dim,):
             raise ValueError(
                 f"observation has shape {tuple(observation.shape)}, but the denoiser expects a last "
@@ -119,17 +123,22 @@ class DenoisingMLP(nn.Module):
                 f"observation batch shape {tuple(observation.shape[:-1])} and action batch shape "
                 f"{tuple(action.shape[:-1])} differ."
             )
-        return self.condition_layer(torch.cat([observation, action], dim=-1))
+        return torch.nn.functional.linear(
+            torch.cat([observation, action], dim=-1), self.condition_layer.weight, self.input_layer.bias
+        )
 
     def time_features(self, t: torch.Tensor) -> torch.Tensor:
         """The first-layer contribution of the step index t, shape ``[*t.shape, width]``."""
         return self.time_layer(self.time_embedding(t))
 
-    def denoise(self, x_t: torch.Tensor, time_features: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
-        """eps_theta from precomputed time and condition features (broadcast against ``x_t[..., :1]``)."""
-        return self.body(self.input_layer(x_t) + time_features + condition)
+    def denoise(self, x_t: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """The output from ``features = condition(s, a) + time_features(t)``, broadcast against ``x_t``.
+
+        The x_t block of the first layer has one input: an outer product, one fused multiply-add.
+        """
+        return self.body(torch.addcmul(features, x_t, self.input_layer.weight.view(-1)))
 
     def forward(
         self, x_t: torch.Tensor, t: torch.Tensor, observation: torch.Tensor, action: torch.Tensor
     ) -> torch.Tensor:
-        return self.denoise(x_t, self.time_features(t), self.condition(observation, action))
+        return self.denoise(x_t, self.condition(observation, action) + self.time_features(t))

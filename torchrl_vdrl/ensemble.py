@@ -1,10 +1,19 @@
-"""N value-diffusion critics evaluated as one vmapped call (double value diffusion, sec. 3.2).
+"""N value-diffusion critics evaluated as one batched call (double value diffusion, sec. 3.2).
 
-The members share one module structure (the first critic's denoiser, schedule and normaliser);
-their denoiser weights are stacked along a leading dimension of size N and swapped in with
-``TensorDict.to_module`` inside ``torch.vmap``. Noise is drawn with ``randomness="different"``, so every
-member runs its own reverse chain. Schedule and normaliser are *not* vmapped: all members, online and
-target, diffuse in the same normalised space.
+The members share one module structure (the first critic's denoiser, schedule and normaliser); their
+denoiser weights are stacked along a leading dimension of size N. Schedule and normaliser are not
+stacked: all members, online and target, diffuse in the same normalised space.
+
+Two paths compute the same thing:
+
+- the fast path, for :class:`DenoisingMLP`: every layer of the N members is one ``torch.baddbmm``
+  over the stacked weights, and the chain's per-step work runs once for all members;
+- the reference path, for any denoiser: ``torch.vmap`` over the stacked weights swapped in with
+  ``TensorDict.to_module``. It is 1.5-2x slower on CPU (functorch's per-op cost, and custom autograd
+  functions such as our Mish run through a generated batching rule).
+
+All noise is drawn outside the batched call, one tensor for all members, so that both paths consume
+the same random numbers: ``tests/test_ensemble.py`` checks they agree in values and gradients.
 """
 from __future__ import annotations
 
@@ -12,6 +21,59 @@ import torch
 from tensordict import TensorDictBase
 
 from .critic import DiffusionCritic
+from .denoiser import DenoisingMLP
+
+
+class _StackedDenoisingMLP:
+    """N :class:`DenoisingMLP` members from stacked weights, with a flat batch ``[B]``.
+
+    Shapes: ``condition`` ``[N, 1, B, W]``; ``time_features`` ``[T, N, 1, 1, W]`` (``time_table``
+    ``[N, T, W]``); ``denoise`` takes x ``[N, K, B, 1]`` and returns ``[N, K, B, 1]``.
+    """
+
+    def __init__(self, module: DenoisingMLP, params: TensorDictBase) -> None:
+        self.module = module
+        self.params = params
+
+    def _linear(self, prefix: tuple[str, ...], x: torch.Tensor, bias: bool = True) -> torch.Tensor:
+        """x ``[N, M, in]`` -> ``[N, M, out]`` through the stacked Linear at ``prefix``."""
+        weight = self.params.get((*prefix, "weight")).transpose(-1, -2)
+        if not bias:
+            return torch.bmm(x, weight)
+        return torch.baddbmm(self.params.get((*prefix, "bias")).unsqueeze(-2), x, weight)
+
+    def condition(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        self.module.condition(observation[:1], action[:1])  # validates the shapes
+        inputs = torch.cat([observation, action], dim=-1)
+        n = self.params.batch_size[0]
+        weight = self.params.get(("condition_layer", "weight")).transpose(-1, -2)
+        bias = self.params.get(("input_layer", "bias")).unsqueeze(-2)
+        return torch.baddbmm(bias, inputs.expand(n, *inputs.shape), weight).unsqueeze(1)
+
+    def time_table(self, steps: torch.Tensor) -> torch.Tensor:
+        """``[N, len(steps), W]``: the time features of every member at every step."""
+        embedding = self.module.time_embedding
+        h = embedding[0](steps).expand(self.params.batch_size[0], -1, -1)
+        h = self._linear(("time_embedding", "1"), h)
+        h = embedding[2](h)
+        h = self._linear(("time_embedding", "3"), h)
+        return self._linear(("time_layer",), h, bias=False)
+
+    def denoise(self, x_t: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        n, k, b, _ = x_t.shape
+        weight = self.params.get(("input_layer", "weight")).view(n, 1, 1, -1)
+        h = torch.addcmul(features, x_t, weight).reshape(n, k * b, -1)
+        for index, layer in enumerate(self.module.body):
+            if isinstance(layer, torch.nn.Linear):
+                h = self._linear(("body", str(index)), h)
+            else:
+                h = layer(h)
+        return h.view(n, k, b, 1)
+
+
+def _flat(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Size]:
+    batch = observation.shape[:-1]
+    return observation.reshape(-1, observation.shape[-1]), action.reshape(-1, action.shape[-1]), batch
 
 
 def ensemble_sample(
@@ -20,17 +82,38 @@ def ensemble_sample(
     observation: torch.Tensor,
     action: torch.Tensor,
     num_samples: int = 1,
+    *,
+    noise: torch.Tensor | None = None,
+    target: bool = False,
+    reference: bool = False,
 ) -> torch.Tensor:
     """Return samples of every member, shape ``[N, num_samples, *batch, 1]``.
 
-    ``params`` holds the N members' denoiser weights, stacked along dim 0.
+    ``params`` holds the N members' denoiser weights, stacked along dim 0; ``noise``
+    (``[N, T, num_samples, *batch, 1]``) is drawn when ``None``. ``target=True``: the params are target
+    copies, de-normalised with the target statistics. ``reference=True`` takes the vmap path.
     """
+    if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+        raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
+    n = params.batch_size[0]
+    batch = observation.shape[:-1]
+    if noise is None:
+        noise = torch.randn(n, critic.num_steps, num_samples, *batch, 1, device=observation.device, dtype=observation.dtype)
+    if reference or not isinstance(critic.denoiser, DenoisingMLP):
 
-    def member(member_params: TensorDictBase) -> torch.Tensor:
-        with member_params.to_module(critic.denoiser, preserve_module_state=False):
-            return critic.sample(observation, action, num_samples)
+        def member(member_params: TensorDictBase, member_noise: torch.Tensor) -> torch.Tensor:
+            with member_params.to_module(critic.denoiser, preserve_module_state=False):
+                return critic.sample(observation, action, num_samples, noise=member_noise, target=target)
 
-    return torch.vmap(member, randomness="different")(params)
+        return torch.vmap(member, randomness="different")(params, noise)
+    stacked = _StackedDenoisingMLP(critic.denoiser, params)
+    flat_observation, flat_action, _ = _flat(observation, action)
+    steps = torch.arange(critic.num_steps, device=observation.device)
+    time_features = stacked.time_table(steps).transpose(0, 1).unsqueeze(2).unsqueeze(2)  # [T, N, 1, 1, W]
+    flat_noise = noise.reshape(n, critic.num_steps, num_samples, -1, 1).transpose(0, 1)  # [T, N, K, B, 1]
+    condition = stacked.condition(flat_observation, flat_action)
+    samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target)
+    return samples.view(n, num_samples, *batch, 1)
 
 
 def ensemble_denoising_loss(
@@ -41,17 +124,46 @@ def ensemble_denoising_loss(
     target_return: torch.Tensor,
     *,
     per_member_targets: bool = False,
+    t: torch.Tensor | None = None,
+    noise: torch.Tensor | None = None,
+    reference: bool = False,
 ) -> torch.Tensor:
     """Eq. 10 for every member, shape ``[N, *batch]``.
 
     ``target_return`` is ``[*batch, 1]`` (one target for all members) or, with
-    ``per_member_targets=True``, ``[N, *batch, 1]``. The normaliser is left untouched: update it once,
-    outside the vmapped call, with :meth:`ReturnNormalizer.update_`.
+    ``per_member_targets=True``, ``[N, *batch, 1]``. ``t`` (``[N, *batch]``) and ``noise``
+    (``[N, *batch, 1]``) are drawn when ``None``. The normaliser is left untouched: update it once,
+    outside, with :meth:`ReturnNormalizer.update_`.
     """
+    n = params.batch_size[0]
+    batch = observation.shape[:-1]
+    if t is None:
+        t = torch.randint(0, critic.num_steps, (n, *batch), device=observation.device)
+    if noise is None:
+        noise = torch.randn(n, *batch, 1, device=observation.device, dtype=observation.dtype)
+    if not per_member_targets:
+        target_return = target_return.expand(n, *target_return.shape)
+    if reference or not isinstance(critic.denoiser, DenoisingMLP):
 
-    def member(member_params: TensorDictBase, target: torch.Tensor) -> torch.Tensor:
-        with member_params.to_module(critic.denoiser, preserve_module_state=False):
-            return critic.denoising_loss(observation, action, target, update_normalizer=False)
+        def member(member_params, member_target, member_t, member_noise):
+            with member_params.to_module(critic.denoiser, preserve_module_state=False):
+                return critic.denoising_loss(
+                    observation, action, member_target, update_normalizer=False, t=member_t, noise=member_noise
+                )
 
-    in_dims = (0, 0 if per_member_targets else None)
-    return torch.vmap(member, in_dims=in_dims, randomness="different")(params, target_return)
+        return torch.vmap(member, randomness="different")(params, target_return, t, noise)
+    if target_return.shape != (n, *batch, 1):
+        raise ValueError(f"target_return has shape {tuple(target_return.shape)}; expected {(n, *batch, 1)}.")
+    stacked = _StackedDenoisingMLP(critic.denoiser, params)
+    flat_observation, flat_action, _ = _flat(observation, action)
+    y = critic.normalizer.normalize(target_return.detach()).reshape(n, 1, -1, 1)
+    flat_t = t.reshape(n, 1, -1, 1)
+    flat_noise = noise.reshape(n, 1, -1, 1)
+    x_t = critic.schedule.q_sample(y, flat_t, flat_noise)
+    steps = torch.arange(critic.num_steps, device=observation.device)
+    table = stacked.time_table(steps)  # [N, T, W]
+    time_features = torch.gather(table, 1, t.reshape(n, -1, 1).expand(-1, -1, table.shape[-1]))
+    features = stacked.condition(flat_observation, flat_action) + time_features.unsqueeze(1)
+    residual = stacked.denoise(x_t, features)
+    error = (critic.noise_prediction(x_t, flat_t, residual) - flat_noise).square().sum(-1)
+    return error.view(n, *batch)

@@ -14,8 +14,8 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, InitTracker, RewardSum, StepCounter, TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
-from torchrl.objectives import SoftUpdate
 
+from .activations import Mish
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP
 from .loss import VDRLLoss
@@ -24,7 +24,7 @@ from .schedule import NoiseSchedule
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     "gelu": nn.GELU,
-    "mish": nn.Mish,
+    "mish": Mish,  # nn.Mish, through fused kernels (activations.py)
     "relu": nn.ReLU,
     "silu": nn.SiLU,
     "tanh": nn.Tanh,
@@ -106,7 +106,8 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
     return critic.to(device)
 
 
-def make_loss(cfg: Any, actor: ProbabilisticActor, critic: DiffusionCritic) -> tuple[VDRLLoss, SoftUpdate]:
+def make_loss(cfg: Any, actor: ProbabilisticActor, critic: DiffusionCritic) -> tuple[VDRLLoss, Any]:
+    """The loss and its target updater (a TorchRL ``SoftUpdate`` at rate ``optim.tau``)."""
     algo = cfg.algo
     loss = VDRLLoss(
         actor,
@@ -117,8 +118,9 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: DiffusionCritic) -> t
         entropy=algo.entropy,
         alpha_init=algo.alpha_init,
         gamma=cfg.optim.gamma,
+        check_finite=False,  # the recipe checks its metrics once per batch instead of syncing per update
     )
-    return loss, SoftUpdate(loss, tau=cfg.optim.tau)
+    return loss, loss.make_target_updater(tau=cfg.optim.tau)
 
 
 def make_optimizers(cfg: Any, loss: VDRLLoss) -> dict[str, torch.optim.Optimizer]:
@@ -138,7 +140,8 @@ def make_replay_buffer(cfg: Any, device: torch.device, scratch_dir: str | None =
     """A uniform buffer on the training device; ``replay_buffer.on_disk`` memory-maps it under the run dir."""
     rb = cfg.replay_buffer
     if rb.on_disk:
-        storage = LazyMemmapStorage(rb.capacity, scratch_dir=scratch_dir, device=device)
+        # existsok: a resumed run maps the same files again before loading the checkpoint into them
+        storage = LazyMemmapStorage(rb.capacity, scratch_dir=scratch_dir, device=device, existsok=True)
     else:
         storage = LazyTensorStorage(rb.capacity, device=device)
     return TensorDictReplayBuffer(storage=storage, batch_size=rb.batch_size)

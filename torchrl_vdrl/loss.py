@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictModule, TensorDictParams, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import LossModule
+from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
 from .critic import DiffusionCritic
@@ -48,7 +48,10 @@ class VDRLLoss(LossModule):
     - ``loss_alpha``: SAC's temperature loss -log(alpha) (log pi(a|s) + target_entropy), with the entropy term only.
 
     Targets of the critics *and* of the actor (Algorithm 1, lines 13-14) are created here; update both
-    with ``torchrl.objectives.SoftUpdate(loss, tau=0.005)``.
+    with TorchRL's ``SoftUpdate``, made by :meth:`make_target_updater` (``loss.make_target_updater(tau=0.005)``),
+    which also sets the return normaliser's target statistics to follow the same Polyak rate. A
+    ``SoftUpdate(loss, tau=...)`` built by hand works the same when its tau equals
+    ``critic.normalizer.target_rate`` (0.005 for both by default).
 
     Choices where the paper is silent (each a switch):
 
@@ -77,20 +80,21 @@ class VDRLLoss(LossModule):
         target_entropy: the temperature's target; ``"auto"`` is -|A|.
         gamma: discount of the TD(0) value estimator (0.99 when ``None``).
         reduction: ``"mean"``, ``"sum"`` or ``"none"`` over the batch.
+        check_finite: raise ``FloatingPointError`` when a target return is NaN or infinite. It costs one
+            host sync per call; a training loop that checks its metrics once per batch can turn it off.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule, NormalParamExtractor
         >>> from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
-        >>> from torchrl.objectives import SoftUpdate
         >>> from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
         >>> net = torch.nn.Sequential(MLP(in_features=3, out_features=4, num_cells=[32]), NormalParamExtractor())
         >>> actor = ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]),
         ...     in_keys=["loc", "scale"], distribution_class=TanhNormal, return_log_prob=True)
         >>> critic = DiffusionCritic(DenoisingMLP(3, 2, num_cells=(32, 32)), NoiseSchedule(10))
         >>> loss = VDRLLoss(actor, critic)
-        >>> updater = SoftUpdate(loss, tau=0.005)
+        >>> updater = loss.make_target_updater(tau=0.005)  # a torchrl.objectives.SoftUpdate
         >>> data = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2) * 2 - 1,
         ...     "next": {"observation": torch.randn(8, 3), "reward": torch.randn(8, 1),
         ...              "done": torch.zeros(8, 1, dtype=torch.bool),
@@ -147,6 +151,7 @@ class VDRLLoss(LossModule):
         target_entropy: float | str = "auto",
         gamma: float | None = None,
         reduction: str = "mean",
+        check_finite: bool = True,
     ) -> None:
         super().__init__()
         if isinstance(num_value_nets, bool) or not isinstance(num_value_nets, int) or num_value_nets < 1:
@@ -163,6 +168,7 @@ class VDRLLoss(LossModule):
         self.num_value_nets = num_value_nets
         self.num_samples = num_samples
         self.reduction = reduction
+        self.check_finite = check_finite
         self._gamma = gamma
 
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
@@ -186,6 +192,14 @@ class VDRLLoss(LossModule):
         self.__dict__["sample_selection"] = SampleSelectionTarget(
             actor_network, critic, selection=selection, value_estimator=self.value_estimator, **self._target_keys()
         )
+
+    def make_target_updater(self, tau: float = 0.005) -> SoftUpdate:
+        """TorchRL's ``SoftUpdate`` for the critics' and the actor's targets, with the return normaliser's
+        target statistics set to follow the same rate tau (see ``ReturnNormalizer``)."""
+        if not 0 < tau <= 1:
+            raise ValueError(f"tau must lie in (0, 1], got {tau!r}.")
+        self.return_normalizer.target_rate = tau
+        return SoftUpdate(self, tau=tau)
 
     @staticmethod
     def _ensemble_members(value_network, num_value_nets: int) -> list[DiffusionCritic]:
@@ -331,7 +345,8 @@ class VDRLLoss(LossModule):
         independent = self.sample_selection.selection == "independent"
         if independent:
             target = target.movedim(-2, 0)  # [N, *batch, 1]: one target per critic
-        self._check_finite(target, "the target return")
+        if self.check_finite:
+            self._check_finite(target, "the target return")
         if self.training:
             self.return_normalizer.update_(target)
         observation = tensordict.get(self.critic.in_keys[0])
@@ -370,7 +385,7 @@ class VDRLLoss(LossModule):
 
     @staticmethod
     def _check_finite(value: torch.Tensor, what: str) -> None:
-        # A host sync, but a cheap one, and a NaN target silently poisons both critics for good.
+        # A NaN target silently poisons both critics for good: stop at the first one.
         if not torch.isfinite(value).all():
             raise FloatingPointError(f"VDRLLoss: {what} is not finite (NaN or inf); check rewards and observations.")
 
@@ -381,5 +396,5 @@ class VDRLLoss(LossModule):
     ) -> torch.Tensor:
         """The estimated Q(s, a), shape ``[*batch]``: min over critics of the mean of ``num_samples`` draws."""
         params = self.target_value_network_params if target else self.value_network_params
-        samples = ensemble_sample(self.critic, params, observation, action, num_samples)
+        samples = ensemble_sample(self.critic, params, observation, action, num_samples, target=target)
         return samples.mean(1).min(0).values.squeeze(-1)

@@ -20,6 +20,15 @@ Slowly adapting statistics pinned to the first tiny targets, combined with clipp
 space, cap the representable returns, and the critic's estimates stall far below the truth (see the
 project's DESIGN notes). With ``momentum = 0.01`` the statistics lag the targets by ~100 updates, far
 faster than the ~1 / (1 - gamma) target-network generations over which values grow.
+
+Target copies: a target critic is a Polyak average of the online critic's weights, and those weights
+were trained to produce *normalised* returns under the statistics of their time. De-normalising its
+samples with the *current* statistics amplifies them by scale_now / scale_then: while returns grow,
+scale grows, the amplified targets widen, scale grows faster, and the estimates run away (seen on
+Pendulum: Q near -1e18 after 2 000 updates). So the normaliser also keeps ``target_loc`` and
+``target_var``, the Polyak averages of ``loc`` and ``var`` with the rate of the target networks
+(``target_rate``, the paper's tau = 0.005), updated once per ``update_`` as SoftUpdate updates the
+weights once per step; target critics de-normalise with them (``denormalize(x, target=True)``).
 """
 from __future__ import annotations
 
@@ -37,10 +46,15 @@ class ReturnNormalizer(nn.Module):
             which is the DDPM of the paper taken literally.
     """
 
-    def __init__(self, momentum: float = 0.01, min_scale: float = 1e-2, enabled: bool = True) -> None:
+    def __init__(
+        self, momentum: float = 0.01, min_scale: float = 1e-2, enabled: bool = True, target_rate: float = 0.005
+    ) -> None:
         super().__init__()
         if not 0 < momentum <= 1:
             raise ValueError(f"momentum must lie in (0, 1], got {momentum!r}.")
+        if not 0 < target_rate <= 1:
+            raise ValueError(f"target_rate must lie in (0, 1], got {target_rate!r}.")
+        self.target_rate = target_rate
         if not min_scale > 0:
             raise ValueError(f"min_scale must be > 0, got {min_scale!r}.")
         self.momentum = momentum
@@ -49,10 +63,16 @@ class ReturnNormalizer(nn.Module):
         self.register_buffer("loc", torch.zeros(()))
         self.register_buffer("var", torch.ones(()))
         self.register_buffer("count", torch.zeros(()))
+        self.register_buffer("target_loc", torch.zeros(()))
+        self.register_buffer("target_var", torch.ones(()))
 
     @property
     def scale(self) -> torch.Tensor:
         return self.var.sqrt().clamp_min(self.min_scale)
+
+    @property
+    def target_scale(self) -> torch.Tensor:
+        return self.target_var.sqrt().clamp_min(self.min_scale)
 
     @torch.no_grad()
     def update_(self, target: torch.Tensor) -> None:
@@ -65,6 +85,10 @@ class ReturnNormalizer(nn.Module):
         delta = batch_mean - self.loc
         self.var.copy_((1 - w) * self.var + w * batch_var + w * (1 - w) * delta.square())
         self.loc.add_(w * delta)
+        # Polyak average for the target copies; the first batch sets them (the targets start as copies).
+        rate = torch.where(self.count == 0, 1.0, self.target_rate)
+        self.target_loc.lerp_(self.loc, rate)
+        self.target_var.lerp_(self.var, rate)
         self.count.add_(1)
 
     def normalize(self, value: torch.Tensor) -> torch.Tensor:
@@ -72,10 +96,13 @@ class ReturnNormalizer(nn.Module):
             return value
         return (value - self.loc) / self.scale
 
-    def denormalize(self, value: torch.Tensor) -> torch.Tensor:
+    def denormalize(self, value: torch.Tensor, target: bool = False) -> torch.Tensor:
+        """Raw returns from normalised ones, with the target copies' statistics when ``target``."""
         if not self.enabled:
             return value
+        if target:
+            return value * self.target_scale + self.target_loc
         return value * self.scale + self.loc
 
     def extra_repr(self) -> str:
-        return f"momentum={self.momentum}, min_scale={self.min_scale}, enabled={self.enabled}"
+        return f"momentum={self.momentum}, min_scale={self.min_scale}, enabled={self.enabled}, target_rate={self.target_rate}"

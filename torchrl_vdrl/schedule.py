@@ -92,6 +92,18 @@ class NoiseSchedule(nn.Module):
         }
         for name, value in coefficients.items():
             self.register_buffer(name, value.float())
+        # The reverse chain runs a Python loop over t: plain floats, computed once in float64, spare it
+        # a tensor indexing and a broadcast per coefficient and step (and are constants to torch.compile).
+        self.reverse_coefficients: list[tuple[float, float, float, float, float]] = [
+            (
+                alphas_cumprod[t].sqrt().item(),
+                ((1 - alphas_cumprod[t]) / alphas_cumprod[t]).sqrt().item(),
+                coefficients["posterior_mean_coef1"][t].item(),
+                coefficients["posterior_mean_coef2"][t].item(),
+                (0.5 * coefficients["posterior_log_variance_clipped"][t]).exp().item() if t > 0 else 0.0,
+            )
+            for t in range(num_steps)
+        ]
 
     def q_sample(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """Draws x_t ~ q(x_t | x_0) (eq. 6): sqrt(alpha_bar_t) x_0 + sqrt(1 - alpha_bar_t) eps."""
@@ -105,10 +117,9 @@ class NoiseSchedule(nn.Module):
         self, x0: torch.Tensor, x_t: torch.Tensor, t: int, noise: torch.Tensor
     ) -> torch.Tensor:
         """One reverse step (eq. 4): a draw of x_{t-1} ~ q(x_{t-1} | x_t, x_0); the last step adds no noise."""
-        mean = self.posterior_mean_coef1[t] * x0 + self.posterior_mean_coef2[t] * x_t
-        if t == 0:
-            return mean
-        return mean + (0.5 * self.posterior_log_variance_clipped[t]).exp() * noise
+        _, _, coef1, coef2, sigma = self.reverse_coefficients[t]
+        mean = torch.add(x0 * coef1, x_t, alpha=coef2)
+        return mean if t == 0 else mean.add_(noise, alpha=sigma)
 
     def extra_repr(self) -> str:
         return f"num_steps={self.num_steps}, kind={self.kind!r}"

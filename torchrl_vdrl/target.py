@@ -39,6 +39,8 @@ class SampleSelectionTarget(TensorDictModuleBase):
         value_estimator: the TorchRL estimator that discounts; defaults to TD(0) with gamma = 0.99.
         action_key, log_prob_key, value_key, value_target_key: tensordict keys. ``value_key`` is where the
             selected next-state value is handed to the estimator.
+        target_statistics: de-normalise the target critics' samples with the normaliser's target
+            statistics (``True``, for Polyak-averaged target weights) or its online ones.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -64,8 +66,10 @@ class SampleSelectionTarget(TensorDictModuleBase):
         log_prob_key: NestedKey = "action_log_prob",
         value_key: NestedKey = "state_value",
         value_target_key: NestedKey = "value_target",
+        target_statistics: bool = True,
     ) -> None:
         super().__init__()
+        self.target_statistics = target_statistics
         if selection not in SELECTION_RULES:
             raise ValueError(f"Unknown selection rule {selection!r}; allowed rules are {SELECTION_RULES}.")
         self.selection = selection
@@ -116,7 +120,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
             next_td = self.actor_network(next_td)
         next_observation = tensordict.get(("next", self.value_network.in_keys[0]))
         next_action = next_td.get(self.action_key)
-        next_samples = ensemble_sample(self.value_network, value_params, next_observation, next_action)[:, 0]
+        next_samples = ensemble_sample(
+            self.value_network, value_params, next_observation, next_action, target=self.target_statistics
+        )[:, 0]
         next_value = self.select(next_samples)  # Eq. 11: sample selection
         if alpha is not None:
             next_value = next_value - alpha * next_td.get(self.log_prob_key).unsqueeze(-1)

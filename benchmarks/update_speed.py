@@ -1,0 +1,209 @@
+"""Speed of one VDRL update against TorchRL's SAC update, measured side by side in one process.
+
+    python benchmarks/update_speed.py                 # Walker2d sizes, eager and compiled, CPU
+    python benchmarks/update_speed.py --no-compile --json results.json
+    python benchmarks/update_speed.py --device cuda --obs-dim 376 --act-dim 17   # Humanoid sizes on a GPU
+
+A full update is: loss, backward, optimiser steps, SoftUpdate. Both use 2x256 critics and a 2x256 tanh-Gaussian
+actor, batch 256; VDRL uses T diffusion steps, Mish critics and GeLU actor (the paper), SAC ReLU (TorchRL's
+recipe). Prints medians, the ratios VDRL / SAC, the multiply-add count of each update, the GFLOP/s reached,
+the GFLOP/s of a plain batched 256x256 matmul in the same run, and the latency of one action.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
+
+
+def make_actor(obs_dim, act_dim, width, activation, device):
+    net = nn.Sequential(
+        MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=[width, width], activation_class=activation, device=device),
+        NormalParamExtractor(),
+    )
+    return ProbabilisticActor(
+        TensorDictModule(net, ["observation"], ["loc", "scale"]), in_keys=["loc", "scale"],
+        distribution_class=TanhNormal, return_log_prob=True,
+        distribution_kwargs={"low": -torch.ones(act_dim, device=device), "high": torch.ones(act_dim, device=device)},
+    )
+
+
+def make_vdrl(args, device):
+    actor = make_actor(args.obs_dim, args.act_dim, args.width, nn.GELU, device)
+    critic = DiffusionCritic(DenoisingMLP(args.obs_dim, args.act_dim, (args.width, args.width)), NoiseSchedule(args.steps)).to(device)
+    return VDRLLoss(actor, critic, num_samples=args.num_samples, check_finite=False)
+
+
+def make_sac(args, device):
+    actor = make_actor(args.obs_dim, args.act_dim, args.width, nn.ReLU, device)
+    qnet = ValueOperator(
+        MLP(in_features=args.obs_dim + args.act_dim, out_features=1, num_cells=[args.width, args.width], device=device),
+        in_keys=["observation", "action"],
+    )
+    return SACLoss(actor, qnet, num_qvalue_nets=2, action_spec=None, target_entropy=-float(args.act_dim))
+
+
+def make_update(loss):
+    updater = SoftUpdate(loss, tau=0.005)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+
+    def update(batch):
+        out = loss(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        updater.step()
+        return out.detach()
+
+    return update
+
+
+def batch(args, device):
+    b = args.batch
+    return TensorDict(
+        {"observation": torch.randn(b, args.obs_dim), "action": torch.rand(b, args.act_dim) * 2 - 1,
+         "next": {"observation": torch.randn(b, args.obs_dim), "reward": torch.randn(b, 1),
+                  "done": torch.zeros(b, 1, dtype=torch.bool), "terminated": torch.zeros(b, 1, dtype=torch.bool)}},
+        [b], device=device,
+    )
+
+
+def median_ms(fn, repeats, warmup, device):
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    for _ in range(warmup):
+        fn()
+    sync()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        sync()
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
+def mlp_flops(rows, sizes):
+    """2 x multiply-adds of a dense MLP with layer sizes ``sizes`` on ``rows`` inputs."""
+    return 2 * rows * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def vdrl_flops(args):
+    """Multiply-adds (x2) of our VDRL update, counted from the code: backward of a layer costs 2x its
+    forward when its weights get gradients (input and weight grads), 1x when only the input needs one."""
+    b, w, o, a, t, n, k, e = args.batch, args.width, args.obs_dim, args.act_dim, args.steps, 2, args.num_samples, 16
+    per_step_row = 2 * (w * w + w + w)  # hidden WxW, output W->1, the x_t outer product
+    condition = 2 * b * (o + a) * w  # once per chain
+    time_table = 2 * t * (e * 2 * e + 2 * e * e + e * w)
+    chain = lambda rows: n * (condition + time_table + t * rows * per_step_row)  # noqa: E731
+    target = chain(b)  # no grad
+    actor_chain = chain(k * b) * 2  # forward + input-gradient backward (critic weights detached)
+    denoise = 3 * n * (condition + b * per_step_row)  # forward + input and weight gradients
+    actor_net = mlp_flops(b, [o, w, w, 2 * a])
+    actors = actor_net + 3 * actor_net  # target policy on s' (no grad), policy on s with backward
+    return target + actor_chain + denoise + actors
+
+
+def sac_flops(args):
+    b, w, o, a, n = args.batch, args.width, args.obs_dim, args.act_dim, 2
+    q = mlp_flops(b, [o + a, w, w, 1])
+    actor_net = mlp_flops(b, [o, w, w, 2 * a])
+    target = actor_net + n * q
+    critic = 3 * n * q
+    actor = 3 * actor_net + 2 * n * q
+    return target + critic + actor
+
+
+def matmul_gflops(device, repeats):
+    x = torch.randn(2, 256, 256, device=device)
+    y = torch.randn(2, 256, 256, device=device)
+    ms = median_ms(lambda: torch.bmm(x, y), repeats * 10, 10, device)
+    return 2 * 2 * 256**3 / (ms * 1e-3) / 1e9
+
+
+def inference_ms(loss, args, device):
+    """One observation to one action with the deterministic policy, as a collector or a robot calls it.
+
+    VDRL acts with its Gaussian actor alone (the diffusion model is the critic), so its latency is the
+    actor's; the paper's Table 5 reports 3.6 ms for VDRL and 0.4 ms for SAC.
+    """
+    actor = loss.actor_network  # shares its weights with loss.actor_network_params
+    observation = torch.randn(args.obs_dim, device=device)
+
+    def act():
+        with torch.inference_mode(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            actor(TensorDict(observation=observation, batch_size=[]))
+
+    return median_ms(act, 300, 30, device)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--obs-dim", type=int, default=17)
+    parser.add_argument("--act-dim", type=int, default=6)
+    parser.add_argument("--width", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=10, help="diffusion steps T")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--num-samples", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--no-compile", action="store_true")
+    parser.add_argument("--json", default=None, help="also write the figures to this file")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    data = batch(args, device)
+    modes = ["eager"] + ([] if args.no_compile else ["compile"])
+    results = {"device": str(device), "args": vars(args)}
+    if device.type == "cuda":
+        results["device_name"] = torch.cuda.get_device_name()
+    for name, factory in (("vdrl", make_vdrl), ("sac", make_sac)):
+        for mode in modes:
+            loss = factory(args, device)
+            update = make_update(loss)
+            if mode == "compile":
+                update = torch.compile(update)
+                start = time.perf_counter()
+                update(data)
+                results[f"{name}_{mode}_compile_s"] = time.perf_counter() - start
+            results[f"{name}_{mode}_ms"] = median_ms(lambda: update(data), args.repeats, 3, device)
+            print(f"{name:5s} {mode:8s} {results[f'{name}_{mode}_ms']:8.2f} ms / update", flush=True)
+        results[f"{name}_inference_ms"] = inference_ms(factory(args, device), args, device)
+    results["vdrl_gflop"] = vdrl_flops(args) / 1e9
+    results["sac_gflop"] = sac_flops(args) / 1e9
+    results["matmul_gflops"] = matmul_gflops(device, args.repeats)
+    rows = [("update, eager (ms)", results["vdrl_eager_ms"], results["sac_eager_ms"])]
+    if "compile" in modes:
+        rows.append(("update, compiled (ms)", results["vdrl_compile_ms"], results["sac_compile_ms"]))
+    rows.append(("GFLOP per update", results["vdrl_gflop"], results["sac_gflop"]))
+    rows.append(("actor inference, 1 obs (ms)", results["vdrl_inference_ms"], results["sac_inference_ms"]))
+    print(f"\n| {'figure':32s} | {'VDRL':>9s} | {'SAC':>9s} | {'VDRL / SAC':>10s} |")
+    print(f"|{'-' * 34}|{'-' * 11}|{'-' * 11}|{'-' * 12}|")
+    for label, v, s in rows:
+        print(f"| {label:32s} | {v:9.3f} | {s:9.3f} | {v / s:10.2f} |")
+    for mode in modes:
+        gflops = results["vdrl_gflop"] / (results[f"vdrl_{mode}_ms"] * 1e-3)
+        results[f"vdrl_{mode}_gflops"] = gflops
+        print(f"VDRL {mode}: {gflops:.1f} GFLOP/s = {gflops / results['matmul_gflops']:.2f} of a batched 256x256 "
+              f"matmul ({results['matmul_gflops']:.1f} GFLOP/s, same run)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

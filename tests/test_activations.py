@@ -1,0 +1,29 @@
+import torch
+import torch.nn.functional as F
+
+from torchrl_vdrl.activations import Mish, mish
+
+
+def test_values_match_f_mish_over_a_wide_range():
+    x = torch.linspace(-60, 60, 10001)
+    torch.testing.assert_close(mish(x), F.mish(x), rtol=1e-6, atol=1e-6)
+    assert torch.isfinite(mish(torch.tensor([1e4, -1e4]))).all()
+
+
+def test_gradients_match_f_mish():
+    x = torch.randn(4, 64, 32) * 5
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    g = torch.randn_like(x)
+    (mish(a) * g).sum().backward()
+    (F.mish(b) * g).sum().backward()
+    torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_gradcheck_in_double():
+    x = (torch.randn(50, dtype=torch.double) * 6).requires_grad_()
+    assert torch.autograd.gradcheck(Mish(), (x,))
+
+
+def test_under_vmap_falls_back_to_reference():
+    x = torch.randn(3, 7)
+    torch.testing.assert_close(torch.vmap(mish)(x), F.mish(x))

@@ -1,0 +1,85 @@
+"""The batched ensemble (the fast path) against torch.vmap over to_module (the plain reference path)."""
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
+from torchrl_vdrl.ensemble import ensemble_denoising_loss, ensemble_sample
+
+from .conftest import make_batch, make_tanh_actor
+
+
+def _members(activation=nn.Mish):
+    critics = [DiffusionCritic(DenoisingMLP(3, 2, (16, 16), activation=activation), NoiseSchedule(4)) for _ in range(3)]
+    for critic in critics:  # non-zero output layers, so that every layer matters
+        nn.init.normal_(critic.denoiser.body[-1].weight, std=0.3)
+    critics[0].normalizer.update_(torch.randn(32, 1) * 20 + 100)
+    params = TensorDict.from_modules(*[c.denoiser for c in critics]).clone()
+    for key, value in params.items(True, True):
+        if key[-1] != "frequencies":  # a buffer: the sinusoidal embedding is fixed
+            value.requires_grad_()
+    return critics[0], params
+
+
+def _leaves(params):
+    return [v for v in params.values(True, True) if v.requires_grad]
+
+
+@pytest.mark.parametrize("num_samples", [1, 3])
+def test_batched_sample_matches_vmap_in_values_and_gradients(num_samples):
+    critic, params = _members()
+    obs, act = torch.randn(5, 4, 3), torch.randn(5, 4, 2, requires_grad=True)
+    noise = torch.randn(3, critic.num_steps, num_samples, 5, 4, 1)
+    results = []
+    for reference in (False, True):
+        out = ensemble_sample(critic, params, obs, act, num_samples, noise=noise, reference=reference)
+        grads = torch.autograd.grad(out.square().sum(), [act, *_leaves(params)])
+        results.append((out, grads))
+    (fast, fast_grads), (ref, ref_grads) = results
+    assert fast.shape == (3, num_samples, 5, 4, 1)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-4)
+    for g_fast, g_ref in zip(fast_grads, ref_grads):
+        torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("per_member", [False, True])
+def test_batched_denoising_loss_matches_vmap(per_member):
+    critic, params = _members()
+    obs, act = torch.randn(6, 3), torch.randn(6, 2)
+    target = torch.randn(3, 6, 1) * 20 + 100 if per_member else torch.randn(6, 1) * 20 + 100
+    t, noise = torch.randint(0, 4, (3, 6)), torch.randn(3, 6, 1)
+    results = []
+    for reference in (False, True):
+        out = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
+                                      noise=noise, reference=reference)
+        results.append((out, torch.autograd.grad(out.sum(), _leaves(params))))
+    torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-5, atol=1e-5)
+    for g_fast, g_ref in zip(results[0][1], results[1][1]):
+        torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-5)
+
+
+def test_fast_mish_loss_equals_nn_mish_loss():
+    """The whole VDRLLoss with our Mish kernels and with nn.Mish: same losses and gradients for one seed."""
+    outputs = []
+    state = None
+    for activation in (None, nn.Mish):
+        torch.manual_seed(0)
+        kwargs = {} if activation is None else {"activation": activation}
+        critic = DiffusionCritic(DenoisingMLP(3, 2, (32, 32), **kwargs), NoiseSchedule(10))
+        loss = VDRLLoss(make_tanh_actor(), critic)
+        if state is None:
+            for p in loss.value_network_params.values(True, True):
+                if p.requires_grad:
+                    p.data.normal_(0, 0.2)
+            state = {k: v.clone() for k, v in loss.state_dict().items()}
+        loss.load_state_dict(state)
+        torch.manual_seed(1)
+        out = loss(make_batch(32))
+        total = out["loss_value"] + out["loss_actor"] + out["loss_alpha"]
+        grads = torch.autograd.grad(total, list(loss.parameters()))
+        outputs.append((out, grads))
+    for key in ("loss_value", "loss_actor", "loss_alpha", "q_estimate"):
+        torch.testing.assert_close(outputs[0][0][key], outputs[1][0][key], rtol=1e-5, atol=1e-5)
+    for a, b in zip(outputs[0][1], outputs[1][1]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

@@ -1,0 +1,104 @@
+"""Validation of the recipe's config, before anything is built.
+
+Every check names the key, the bad value and what is allowed, and all of them together take
+microseconds: a typo fails at start, not at hour 7. Unknown keys are Hydra's to reject (the config is
+in struct mode), unknown ``env=``/``algo=`` options too (Hydra lists the available ones).
+"""
+from __future__ import annotations
+
+from numbers import Number
+from typing import Any
+
+from .schedule import SCHEDULE_KINDS
+from .target import SELECTION_RULES
+
+ALGORITHMS = ("vdrl",)
+
+
+class ConfigError(ValueError):
+    """A config value that is not allowed; the message names the key."""
+
+
+def _get(cfg: Any, key: str) -> Any:
+    node = cfg
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def _check(cfg: Any, key: str, ok, allowed: str) -> None:
+    value = _get(cfg, key)
+    try:
+        good = ok(value)
+    except TypeError:
+        good = False
+    if not good:
+        raise ConfigError(f"config key {key}={value!r} is not allowed: it must be {allowed}.")
+
+
+def _integer(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, Number) and not isinstance(value, bool)
+
+
+def validate_config(cfg: Any) -> None:
+    """Raises :class:`ConfigError` on the first bad value of a recipe config."""
+    _check(cfg, "algo.name", lambda v: v in ALGORITHMS, f"one of {ALGORITHMS}")
+    _check(cfg, "env.name", _known_env, "a registered gymnasium id such as Walker2d-v5")
+    _check(cfg, "seed", _integer, "an integer")
+    _check(cfg, "device", _device, "'auto', 'cpu', 'cuda' or 'cuda:<index>', and CUDA must be present for cuda")
+    for key in ("collector.total_frames", "collector.frames_per_batch"):
+        _check(cfg, key, lambda v: _integer(v) and v > 0, "a positive integer")
+    _check(cfg, "collector.init_random_frames", lambda v: _integer(v) and v >= 0, "an integer >= 0")
+    _check(cfg, "replay_buffer.capacity", lambda v: _integer(v) and v > 0, "a positive integer")
+    capacity = cfg.replay_buffer.capacity
+    _check(cfg, "replay_buffer.batch_size", lambda v: _integer(v) and 1 <= v <= capacity,
+           f"an integer between 1 and replay_buffer.capacity={capacity}")
+    _check(cfg, "optim.tau", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
+    _check(cfg, "optim.gamma", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
+    _check(cfg, "optim.utd_ratio", lambda v: _number(v) and v > 0, "a number > 0")
+    for key in ("optim.actor_lr", "optim.critic_lr", "optim.alpha_lr"):
+        _check(cfg, key, lambda v: _number(v) and v > 0, "a number > 0")
+    _check(cfg, "diffusion.steps", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+    _check(cfg, "diffusion.schedule", lambda v: v in SCHEDULE_KINDS, f"one of {SCHEDULE_KINDS}")
+    _check(cfg, "diffusion.clip_denoised", lambda v: v is None or (_number(v) and v > 0), "a number > 0 or null")
+    _check(cfg, "diffusion.normalizer_momentum", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
+    _check(cfg, "diffusion.time_embed_dim", lambda v: _integer(v) and v >= 2 and v % 2 == 0, "an even integer >= 2")
+    _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
+    _check(cfg, "algo.num_value_nets", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+    _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+    _check(cfg, "algo.alpha_init", lambda v: _number(v) and v > 0, "a number > 0")
+    for key in ("network.actor_cells", "network.critic_cells"):
+        _check(cfg, key, lambda v: len(v) > 0 and all(_integer(c) and c > 0 for c in v), "a non-empty list of positive integers")
+    from .factories import ACTIVATIONS
+
+    for key in ("network.actor_activation", "network.critic_activation"):
+        _check(cfg, key, lambda v: str(v).lower() in ACTIVATIONS, f"one of {sorted(ACTIVATIONS)}")
+    for key in ("eval.interval", "eval.episodes", "eval.q_samples", "checkpoint.interval", "checkpoint.keep"):
+        _check(cfg, key, lambda v: _integer(v) and v > 0, "a positive integer")
+    _check(cfg, "eval.tail_tolerance", lambda v: _number(v) and 0 < v < 1, "a number in (0, 1)")
+    if cfg.cudagraphs:
+        _check(cfg, "device", lambda v: _device(v) and str(v).startswith(("cuda", "auto")) and _cuda(), "a CUDA device for cudagraphs=true")
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def _device(value: Any) -> bool:
+    if value in ("auto", "cpu"):
+        return True
+    if isinstance(value, str) and (value == "cuda" or (value.startswith("cuda:") and value[5:].isdigit())):
+        return _cuda()
+    return False
+
+
+def _known_env(name: Any) -> bool:
+    import gymnasium as gym
+
+    return isinstance(name, str) and name in gym.envs.registry
