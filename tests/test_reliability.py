@@ -5,11 +5,9 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
-from tensordict import TensorDict
 
 from torchrl_vdrl.checkpoint import capture_state, latest_checkpoint, load_checkpoint, restore_state, save_checkpoint
 from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss, make_optimizers, make_replay_buffer
