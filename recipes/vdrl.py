@@ -34,12 +34,13 @@ from torchrl_vdrl.factories import (
     make_env,
     make_loss,
     make_optimizers,
+    make_q_estimate,
     make_replay_buffer,
     resolve_device,
 )
 
-TRAIN_METRICS = {"loss_value": "train/loss_value", "loss_actor": "train/loss_actor", "alpha": "train/alpha",
-                 "q_estimate": "train/q_estimate"}
+TRAIN_METRICS = {"loss_value": "train/loss_value", "loss_qvalue": "train/loss_value", "loss_actor": "train/loss_actor",
+                 "alpha": "train/alpha", "q_estimate": "train/q_estimate"}
 
 
 class _StopRequest:
@@ -84,6 +85,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     critic = make_critic(cfg, env, device)
     loss, target_updater = make_loss(cfg, actor, critic)
     optimizers = make_optimizers(cfg, loss)
+    q_estimate = make_q_estimate(cfg, loss)
     replay_buffer = make_replay_buffer(cfg, device, scratch_dir=str(run_dir / "replay_buffer"))
 
     total_frames = cfg.collector.total_frames
@@ -176,7 +178,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                     raise SystemExit(128 + stop.signum)
                 if frames >= next_eval:
                     result = evaluate(
-                        eval_env, actor, lambda obs, act: loss.q_estimate(obs, act, cfg.eval.q_samples),
+                        eval_env, actor, q_estimate,
                         episodes=cfg.eval.episodes, gamma=cfg.optim.gamma, tail_tolerance=cfg.eval.tail_tolerance,
                     )
                     logger.log_scalar("eval/return_mean", result.return_mean, frames)

@@ -137,3 +137,17 @@ def test_vdrl_learns_inverted_pendulum(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     returns = dict(scalars(only_run_dir(tmp_path / "outputs"))["eval/return_mean"])
     assert max(value for step, value in returns.items() if step >= 1500) > 60, returns
+
+
+def test_sac_baseline_runs_in_the_same_harness(tmp_path):
+    """algo=sac swaps only the loss (TorchRL's SACLoss): same collector, buffer, evaluation, logging, checkpoints."""
+    result = run_recipe(["algo=sac", *[a for a in TINY if not a.startswith("diffusion")], "env=InvertedPendulum"], tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    run_dir = only_run_dir(tmp_path / "outputs")
+    logged = scalars(run_dir)
+    for tag in ("eval/return_mean", "eval/q_bias", "train/loss_value", "train/loss_actor", "train/alpha"):
+        assert tag in logged, tag
+    # InvertedPendulum episodes of an untrained policy terminate: every state counts, the bias is a number
+    assert all(value == value for _, value in logged["eval/q_bias"])
+    assert (run_dir / "checkpoints" / "step_000000000400" / "state.pt").exists()
+    assert "name: sac" in (run_dir / "config.yaml").read_text()

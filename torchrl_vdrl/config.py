@@ -12,7 +12,7 @@ from typing import Any
 from .schedule import SCHEDULE_KINDS
 from .target import SELECTION_RULES
 
-ALGORITHMS = ("vdrl",)
+ALGORITHMS = ("vdrl", "sac")
 
 
 class ConfigError(ValueError):
@@ -67,9 +67,10 @@ def validate_config(cfg: Any) -> None:
     _check(cfg, "diffusion.clip_denoised", lambda v: v is None or (_number(v) and v > 0), "a number > 0 or null")
     _check(cfg, "diffusion.normalizer_momentum", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
     _check(cfg, "diffusion.time_embed_dim", lambda v: _integer(v) and v >= 2 and v % 2 == 0, "an even integer >= 2")
-    _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
     _check(cfg, "algo.num_value_nets", lambda v: _integer(v) and v >= 1, "an integer >= 1")
-    _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+    if cfg.algo.name == "vdrl":
+        _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
+        _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     _check(cfg, "algo.alpha_init", lambda v: _number(v) and v > 0, "a number > 0")
     for key in ("network.actor_cells", "network.critic_cells"):
         _check(cfg, key, lambda v: len(v) > 0 and all(_integer(c) and c > 0 for c in v), "a non-empty list of positive integers")

@@ -13,7 +13,8 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, InitTracker, RewardSum, StepCounter, TransformedEnv
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import LossModule, SACLoss, SoftUpdate, ValueEstimators
 
 from .activations import Mish
 from .critic import DiffusionCritic
@@ -88,8 +89,20 @@ def make_actor(cfg: Any, env: EnvBase, device: torch.device) -> ProbabilisticAct
     )
 
 
-def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic:
+def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic | ValueOperator:
+    """``algo=vdrl``: the diffusion critic; ``algo=sac``: TorchRL's Q(s, a) MLP with the same cells."""
     obs_dim, act_dim = _dims(env)
+    if cfg.algo.name == "sac":
+        return ValueOperator(
+            MLP(
+                in_features=obs_dim + act_dim,
+                out_features=1,
+                num_cells=list(cfg.network.critic_cells),
+                activation_class=activation_class(cfg.network.critic_activation),
+                device=device,
+            ),
+            in_keys=["observation", "action"],
+        )
     diffusion = cfg.diffusion
     critic = DiffusionCritic(
         DenoisingMLP(
@@ -106,9 +119,16 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
     return critic.to(device)
 
 
-def make_loss(cfg: Any, actor: ProbabilisticActor, critic: DiffusionCritic) -> tuple[VDRLLoss, Any]:
+def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[LossModule, SoftUpdate]:
     """The loss and its target updater (a TorchRL ``SoftUpdate`` at rate ``optim.tau``)."""
     algo = cfg.algo
+    if algo.name == "sac":
+        loss = SACLoss(
+            actor, critic, num_qvalue_nets=algo.num_value_nets, alpha_init=algo.alpha_init,
+            action_spec=actor.spec["action"],
+        )
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
+        return loss, SoftUpdate(loss, tau=cfg.optim.tau)
     loss = VDRLLoss(
         actor,
         critic,
@@ -123,17 +143,35 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: DiffusionCritic) -> t
     return loss, loss.make_target_updater(tau=cfg.optim.tau)
 
 
-def make_optimizers(cfg: Any, loss: VDRLLoss) -> dict[str, torch.optim.Optimizer]:
+def make_optimizers(cfg: Any, loss: LossModule) -> dict[str, torch.optim.Optimizer]:
     optim = cfg.optim
+    critic_params = loss.qvalue_network_params if isinstance(loss, SACLoss) else loss.value_network_params
     optimizers = {
         "actor": torch.optim.Adam(loss.actor_network_params.values(True, True), lr=optim.actor_lr),
-        "critic": torch.optim.Adam(
-            [p for p in loss.value_network_params.values(True, True) if p.requires_grad], lr=optim.critic_lr
-        ),
+        "critic": torch.optim.Adam([p for p in critic_params.values(True, True) if p.requires_grad], lr=optim.critic_lr),
     }
-    if loss.entropy:
+    if isinstance(loss, SACLoss) or loss.entropy:
         optimizers["alpha"] = torch.optim.Adam([loss.log_alpha], lr=optim.alpha_lr)
     return optimizers
+
+
+def make_q_estimate(cfg: Any, loss: LossModule):
+    """Q_est(s, a) for the value-bias metric, from each algorithm's own critics: min over the ensemble of
+    the mean of ``eval.q_samples`` return samples for VDRL, min over the Q networks for SAC."""
+    if isinstance(loss, VDRLLoss):
+        return lambda observation, action: loss.q_estimate(observation, action, cfg.eval.q_samples)
+
+    def sac_q(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        net = loss.qvalue_network
+
+        def member(params):
+            with params.to_module(net, preserve_module_state=False):
+                return net.module(torch.cat([observation, action], -1))
+
+        with torch.no_grad():
+            return torch.vmap(member)(loss.qvalue_network_params).min(0).values.squeeze(-1)
+
+    return sac_q
 
 
 def make_replay_buffer(cfg: Any, device: torch.device, scratch_dir: str | None = None) -> TensorDictReplayBuffer:
