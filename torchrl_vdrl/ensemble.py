@@ -71,9 +71,8 @@ class _StackedDenoisingMLP:
         return h.view(n, k, b, 1)
 
 
-def _flat(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Size]:
-    batch = observation.shape[:-1]
-    return observation.reshape(-1, observation.shape[-1]), action.reshape(-1, action.shape[-1]), batch
+def _flat(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return observation.reshape(-1, observation.shape[-1]), action.reshape(-1, action.shape[-1])
 
 
 def ensemble_sample(
@@ -107,7 +106,7 @@ def ensemble_sample(
 
         return torch.vmap(member, randomness="different")(params, noise)
     stacked = _StackedDenoisingMLP(critic.denoiser, params)
-    flat_observation, flat_action, _ = _flat(observation, action)
+    flat_observation, flat_action = _flat(observation, action)
     steps = torch.arange(critic.num_steps, device=observation.device)
     time_features = stacked.time_table(steps).transpose(0, 1).unsqueeze(2).unsqueeze(2)  # [T, N, 1, 1, W]
     flat_noise = noise.reshape(n, critic.num_steps, num_samples, -1, 1).transpose(0, 1)  # [T, N, K, B, 1]
@@ -155,7 +154,7 @@ def ensemble_denoising_loss(
     if target_return.shape != (n, *batch, 1):
         raise ValueError(f"target_return has shape {tuple(target_return.shape)}; expected {(n, *batch, 1)}.")
     stacked = _StackedDenoisingMLP(critic.denoiser, params)
-    flat_observation, flat_action, _ = _flat(observation, action)
+    flat_observation, flat_action = _flat(observation, action)
     y = critic.normalizer.normalize(target_return.detach()).reshape(n, 1, -1, 1)
     flat_t = t.reshape(n, 1, -1, 1)
     flat_noise = noise.reshape(n, 1, -1, 1)
