@@ -1,0 +1,61 @@
+"""The report on event files the test writes itself: its numbers are checked against the values written."""
+import numpy as np
+import pytest
+import yaml
+from torch.utils.tensorboard import SummaryWriter
+
+from torchrl_vdrl.report import iqm, report
+
+
+def _run(root, env, algo, seed, steps_values, biases, extra=None):
+    path = root / f"{env}_{algo}_{seed}"
+    (path / "tb").mkdir(parents=True)
+    config = {"seed": seed, "env": {"label": env, "name": f"{env}-v5"}, "algo": {"name": algo},
+              "diffusion": {"steps": 10}, **(extra or {})}
+    (path / "config.yaml").write_text(yaml.safe_dump(config))
+    writer = SummaryWriter(str(path / "tb"))
+    for (step, value), bias in zip(steps_values, biases):
+        writer.add_scalar("eval/return_mean", value, step, walltime=1000.0 + step)
+        writer.add_scalar("eval/q_bias", bias, step, walltime=1000.0 + step)
+    writer.close()
+
+
+def test_iqm_is_the_mean_of_the_middle_half():
+    assert iqm(np.array([0, 1, 2, 3, 4, 5, 6, 100.0])) == pytest.approx(np.mean([2, 3, 4, 5]))
+
+
+def test_report_tables_and_curves(tmp_path):
+    runs = tmp_path / "multirun"
+    # VDRL on Hopper: 3 seeds; the seed-mean curve peaks at step 20 with values 10, 20, 30
+    for seed, values in enumerate([(5, 10, 8), (6, 20, 9), (7, 30, 13)]):
+        _run(runs, "Hopper", "vdrl", seed, list(zip((10, 20, 30), values)), biases=(1.0, 2.0, 3.0))
+    for seed in range(2):
+        _run(runs, "Hopper", "sac", seed, [(10, 1.0), (20, 2.0), (30, 4.0 + seed)], biases=(-4.0, -4.0, float("nan")))
+    summaries = {s["label"]: s for s in report([runs], tmp_path / "out")}
+    vdrl, sac = summaries["vdrl"], summaries["sac"]
+    assert vdrl["seeds"] == 3 and vdrl["best_step"] == 20
+    assert vdrl["best_mean"] == pytest.approx(20.0) and vdrl["best_std"] == pytest.approx(np.std([10, 20, 30]))
+    assert vdrl["final_mean"] == pytest.approx(10.0) and vdrl["final_std"] == pytest.approx(np.std([8, 9, 13]))
+    assert vdrl["final_iqm"] == pytest.approx(iqm(np.array([8, 9, 13])))
+    low, high = vdrl["final_iqm_ci"]
+    assert 8 <= low <= vdrl["final_iqm"] <= high <= 13
+    assert vdrl["q_bias"] == pytest.approx(2.0) and sac["q_bias"] == pytest.approx(-4.0)  # NaN evaluations skipped
+    assert sac["best_mean"] == pytest.approx(4.5) and sac["best_step"] == 30
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "| Hopper | vdrl | 3 | 20.00 ± 8.16 (20) | 10.00 ± 2.16 |" in text
+    assert "| Hopper | sac | -4.00 |" in text
+    assert (tmp_path / "out" / "curves_Hopper.png").stat().st_size > 10_000
+
+
+def test_swept_keys_become_groups(tmp_path):
+    for steps in (5, 10):
+        for seed in range(2):
+            _run(tmp_path / f"T{steps}", "Ant", "vdrl", seed, [(10, float(steps + seed))], biases=(0.0,),
+                 extra={"diffusion": {"steps": steps}})
+    labels = sorted(s["label"] for s in report([tmp_path], tmp_path / "out"))
+    assert labels == ["vdrl diffusion.steps=10", "vdrl diffusion.steps=5"]
+
+
+def test_no_runs_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="No runs"):
+        report([tmp_path], tmp_path / "out")
