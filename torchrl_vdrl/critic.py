@@ -15,6 +15,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from ._checks import check_count
 from .denoiser import DenoisingMLP
 from .normalization import ReturnNormalizer
 from .schedule import NoiseSchedule
@@ -98,8 +99,7 @@ class DiffusionCritic(TensorDictModuleBase):
         ``target=True`` de-normalises with the target copies' statistics (see ``ReturnNormalizer``): for a
         critic whose weights are the target (Polyak-averaged) weights.
         """
-        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
-            raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
+        check_count("num_samples", num_samples)
         condition = self.denoiser.condition(observation, action)
         steps = torch.arange(self.num_steps, device=condition.device)
         time_features = self.denoiser.time_features(steps)  # [T, width], one row per step index

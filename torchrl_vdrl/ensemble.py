@@ -20,6 +20,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from ._checks import check_count
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP
 
@@ -92,8 +93,7 @@ def ensemble_sample(
     (``[N, T, num_samples, *batch, 1]``) is drawn when ``None``. ``target=True``: the params are target
     copies, de-normalised with the target statistics. ``reference=True`` takes the vmap path.
     """
-    if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
-        raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
+    check_count("num_samples", num_samples)
     n = params.batch_size[0]
     batch = observation.shape[:-1]
     if noise is None:

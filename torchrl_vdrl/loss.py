@@ -17,6 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
+from ._checks import check_count
 from .critic import DiffusionCritic
 from .ensemble import ensemble_denoising_loss, ensemble_sample
 from .target import SampleSelectionTarget
@@ -154,10 +155,8 @@ class VDRLLoss(LossModule):
         check_finite: bool = True,
     ) -> None:
         super().__init__()
-        if isinstance(num_value_nets, bool) or not isinstance(num_value_nets, int) or num_value_nets < 1:
-            raise ValueError(f"num_value_nets must be an integer >= 1, got {num_value_nets!r}.")
-        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
-            raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
+        check_count("num_value_nets", num_value_nets)
+        check_count("num_samples", num_samples)
         if reduction not in REDUCTIONS:
             raise ValueError(f"Unknown reduction {reduction!r}; allowed reductions are {REDUCTIONS}.")
         if not alpha_init > 0:

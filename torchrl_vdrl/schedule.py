@@ -17,6 +17,8 @@ import math
 import torch
 from torch import nn
 
+from ._checks import check_count
+
 SCHEDULE_KINDS = ("linear", "cosine", "vp")
 
 
@@ -63,8 +65,7 @@ class NoiseSchedule(nn.Module):
 
     def __init__(self, num_steps: int = 10, kind: str = "cosine") -> None:
         super().__init__()
-        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
-            raise ValueError(f"num_steps must be an integer >= 1, got {num_steps!r}.")
+        check_count("num_steps", num_steps)
         if kind not in SCHEDULE_KINDS:
             raise ValueError(f"Unknown noise schedule kind {kind!r}; allowed kinds are {SCHEDULE_KINDS}.")
         self.num_steps = num_steps
