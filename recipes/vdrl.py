@@ -10,6 +10,7 @@ import random
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import hydra
@@ -20,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import CudaGraphModule
 from torchrl._utils import timeit
+from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.record.loggers.tensorboard import TensorboardLogger
 from tqdm import tqdm
 
@@ -32,6 +34,7 @@ from torchrl_vdrl.factories import (
     make_collector,
     make_critic,
     make_env,
+    make_exploration_policy,
     make_loss,
     make_optimizers,
     make_q_estimate,
@@ -72,6 +75,26 @@ def _divergence(metrics: TensorDictBase, loss: torch.nn.Module) -> list[str]:
     return [name for name, good in zip([*names, "parameters"], ok) if not good]
 
 
+def make_update(loss: LossModule, optimizers: dict[str, torch.optim.Optimizer], target_updater: SoftUpdate,
+                actor_step: bool = True) -> Callable[[TensorDictBase], TensorDictBase]:
+    """One gradient step on a batch: every ``loss_*`` term, every optimiser, then the Polyak targets.
+    ``actor_step=False`` is TD3's critic-only step: no actor loss, no target update."""
+
+    def update(batch: TensorDictBase) -> TensorDictBase:
+        out = loss(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_") and (actor_step or k != "loss_actor"))
+        for optimizer in optimizers.values():
+            optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        for optimizer in optimizers.values():
+            optimizer.step()  # parameters left without a gradient (the actor's, on a critic-only step) stay
+        if actor_step:
+            target_updater.step()  # Algorithm 1, lines 13-14: Polyak targets of critics and policy
+        return out.detach()
+
+    return update
+
+
 def train(cfg: DictConfig, run_dir: Path) -> None:
     device = resolve_device(cfg.device)
     checkpoint = latest_checkpoint(run_dir) if cfg.resume is not None else None
@@ -99,22 +122,19 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     (run_dir / "version.txt").write_text(f"torchrl-vdrl {torchrl_vdrl.__version__}\n")
     logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
 
-    def update(batch: TensorDictBase) -> TensorDictBase:
-        out = loss(batch)
-        total = sum(value for key, value in out.items() if key.startswith("loss_"))
-        for optimizer in optimizers.values():
-            optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        for optimizer in optimizers.values():
-            optimizer.step()
-        target_updater.step()  # Algorithm 1, lines 13-14: Polyak targets of critics and policy
-        return out.detach()
+    def compiled(update):
+        if cfg.compile:
+            update = torch.compile(update)
+        if cfg.cudagraphs:
+            # Replays the whole update as one CUDA graph: needs static shapes and the buffer on the GPU.
+            update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
+        return update
 
-    if cfg.compile:
-        update = torch.compile(update)
-    if cfg.cudagraphs:
-        # Replays the whole update as one CUDA graph: needs static shapes and the buffer on the GPU.
-        update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
+    # TD3's delayed policy updates: the actor and the targets move once every policy_delay critic updates
+    # (1 for the other algorithms). Counted within a batch, so a resumed run keeps the same rhythm.
+    policy_delay = cfg.algo.get("policy_delay", 1)
+    updates = {flag: compiled(make_update(loss, optimizers, target_updater, actor_step=flag))
+               for flag in ((True, False) if policy_delay > 1 else (True,))}
 
     def checkpoint_now() -> Path:
         state = capture_state(loss, optimizers, frames, cfg.env.name)
@@ -127,7 +147,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     next_eval = (frames // eval_interval + 1) * eval_interval
     next_checkpoint = (frames // ckpt_interval + 1) * ckpt_interval
     collector = make_collector(
-        cfg, actor, total_frames=total_frames - frames,
+        cfg, make_exploration_policy(cfg, actor, env), total_frames=total_frames - frames,
         init_random_frames=max(0, cfg.collector.init_random_frames - frames), seed=cfg.seed + frames, device=device,
     )
     progress = tqdm(total=total_frames, initial=frames, unit="frame", dynamic_ncols=True, file=sys.stdout)
@@ -148,8 +168,8 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                     num_updates = max(1, int(data.numel() * cfg.optim.utd_ratio))
                     outputs = []
                     with timeit("update"):
-                        for _ in range(num_updates):
-                            outputs.append(update(replay_buffer.sample()))
+                        for i in range(num_updates):
+                            outputs.append(updates[i % policy_delay == 0](replay_buffer.sample()))
                             if stop.signum is not None:
                                 break  # finish the current update, not the batch
                         metrics = torch.stack(outputs).mean()  # one host sync per batch, not per update

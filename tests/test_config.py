@@ -53,6 +53,21 @@ def test_bad_value_names_the_key(override, key):
         validate_config(config(override))
 
 
+@pytest.mark.parametrize(
+    "algo, override, key",
+    [
+        ("td3", "algo.policy_delay=0", "algo.policy_delay"),
+        ("td3", "algo.policy_noise=-0.1", "algo.policy_noise"),
+        ("tqc", "algo.num_quantiles=0", "algo.num_quantiles"),
+        ("tqc", "algo.top_quantiles_to_drop_per_net=25", "algo.top_quantiles_to_drop_per_net"),
+    ],
+)
+def test_bad_baseline_value_names_the_key(algo, override, key):
+    validate_config(config(f"algo={algo}"))
+    with pytest.raises(ConfigError, match=rf"config key {key}=.*must be"):
+        validate_config(config(f"algo={algo}", override))
+
+
 def test_misspelled_key_is_refused_by_hydra():
     with pytest.raises(Exception, match="diffusion.stepz"):
         config("diffusion.stepz=10")

@@ -1,4 +1,5 @@
 """Drives the real script, recipes/vdrl.py, through Hydra in subprocesses."""
+import math
 import os
 import signal
 import subprocess
@@ -148,6 +149,23 @@ def test_sac_baseline_runs_in_the_same_harness(tmp_path):
     for tag in ("eval/return_mean", "eval/q_bias", "train/loss_value", "train/loss_actor", "train/alpha"):
         assert tag in logged, tag
     # InvertedPendulum episodes of an untrained policy terminate: every state counts, the bias is a number
-    assert all(value == value for _, value in logged["eval/q_bias"])
+    assert not any(math.isnan(value) for _, value in logged["eval/q_bias"])
     assert (run_dir / "checkpoints" / "step_000000000400" / "state.pt").exists()
     assert "name: sac" in (run_dir / "config.yaml").read_text()
+
+
+def test_td3_and_tqc_baselines_run_in_the_same_harness(tmp_path):
+    """algo=td3 (TD3Loss, deterministic actor, delayed policy) and algo=tqc (TQCLoss, quantile critics) through
+    the real script, with the same evaluation, bias metric and checkpoints."""
+    tiny = [a for a in TINY if not a.startswith(("diffusion", "collector.total_frames", "eval.interval"))]
+    for algo in ("td3", "tqc"):
+        args = [f"algo={algo}", *tiny, "env=InvertedPendulum", "collector.total_frames=300", "eval.interval=300",
+                f"hydra.run.dir={tmp_path / algo}"]
+        result = run_recipe(args, tmp_path)
+        assert result.returncode == 0, result.stderr[-3000:]
+        logged = scalars(tmp_path / algo)
+        for tag in ("eval/return_mean", "eval/q_bias", "train/loss_value", "train/loss_actor"):
+            assert tag in logged, (algo, tag)
+        assert ("train/alpha" in logged) == (algo == "tqc")  # TD3 has no entropy temperature
+        assert not any(math.isnan(value) for _, value in logged["eval/q_bias"])
+        assert (tmp_path / algo / "checkpoints" / "step_000000000300" / "state.pt").exists()

@@ -12,7 +12,7 @@ from typing import Any
 from .schedule import SCHEDULE_KINDS
 from .target import SELECTION_RULES
 
-ALGORITHMS = ("vdrl", "sac")
+ALGORITHMS = ("vdrl", "sac", "td3", "tqc")
 
 
 class ConfigError(ValueError):
@@ -71,7 +71,17 @@ def validate_config(cfg: Any) -> None:
     if cfg.algo.name == "vdrl":
         _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
         _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
-    _check(cfg, "algo.alpha_init", lambda v: _number(v) and v > 0, "a number > 0")
+    if cfg.algo.name != "td3":
+        _check(cfg, "algo.alpha_init", lambda v: _number(v) and v > 0, "a number > 0")
+    if cfg.algo.name == "td3":
+        for key in ("algo.policy_noise", "algo.noise_clip", "algo.exploration_sigma"):
+            _check(cfg, key, lambda v: _number(v) and v >= 0, "a number >= 0")
+        _check(cfg, "algo.policy_delay", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+    if cfg.algo.name == "tqc":
+        _check(cfg, "algo.num_quantiles", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+        quantiles = cfg.algo.num_quantiles
+        _check(cfg, "algo.top_quantiles_to_drop_per_net", lambda v: _integer(v) and 0 <= v < quantiles,
+               f"an integer in [0, algo.num_quantiles={quantiles})")
     for key in ("network.actor_cells", "network.critic_cells"):
         _check(cfg, key, lambda v: len(v) > 0 and all(_integer(c) and c > 0 for c in v), "a non-empty list of positive integers")
     from .factories import ACTIVATIONS

@@ -8,13 +8,36 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, InitTracker, RewardSum, StepCounter, TransformedEnv
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import LossModule, SACLoss, SoftUpdate, ValueEstimators
+from torchrl.envs import (
+    Compose,
+    DoubleToFloat,
+    EnvBase,
+    GymEnv,
+    InitTracker,
+    RewardSum,
+    StepCounter,
+    TransformedEnv,
+)
+from torchrl.modules import (
+    MLP,
+    AdditiveGaussianModule,
+    ProbabilisticActor,
+    TanhModule,
+    TanhNormal,
+    ValueOperator,
+)
+from torchrl.objectives import (
+    LossModule,
+    SACLoss,
+    SoftUpdate,
+    TD3Loss,
+    TQCLoss,
+    ValueEstimators,
+)
 
 from .activations import Mish
 from .critic import DiffusionCritic
@@ -65,9 +88,26 @@ def _dims(env: EnvBase) -> tuple[int, int]:
     return env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
 
 
-def make_actor(cfg: Any, env: EnvBase, device: torch.device) -> ProbabilisticActor:
-    """The paper's policy: a tanh-Gaussian whose mean and scale come from a 2x256 GeLU MLP."""
+def make_actor(cfg: Any, env: EnvBase, device: torch.device) -> ProbabilisticActor | TensorDictSequential:
+    """The paper's policy: a tanh-Gaussian whose mean and scale come from a 2x256 GeLU MLP.
+
+    ``algo=td3`` gets the deterministic policy TD3 needs: the same MLP, its output squashed by tanh into the
+    action bounds (exploration noise is added by :func:`make_exploration_policy`, for collection only).
+    """
     obs_dim, act_dim = _dims(env)
+    if cfg.algo.name == "td3":
+        mlp = MLP(
+            in_features=obs_dim,
+            out_features=act_dim,
+            num_cells=list(cfg.network.actor_cells),
+            activation_class=activation_class(cfg.network.actor_activation),
+            device=device,
+        )
+        spec = env.full_action_spec_unbatched.to(device)
+        return TensorDictSequential(
+            TensorDictModule(mlp, in_keys=["observation"], out_keys=["action_preactivation"]),
+            TanhModule(in_keys=["action_preactivation"], out_keys=["action"], spec=spec),
+        )
     net = nn.Sequential(
         MLP(
             in_features=obs_dim,
@@ -89,14 +129,28 @@ def make_actor(cfg: Any, env: EnvBase, device: torch.device) -> ProbabilisticAct
     )
 
 
+def make_exploration_policy(cfg: Any, actor: TensorDictModule, env: EnvBase) -> TensorDictModule:
+    """The policy the collector runs. Stochastic actors explore by sampling; TD3's deterministic actor gets
+    Gaussian noise of std ``algo.exploration_sigma`` (TD3's 0.1), projected back into the action bounds."""
+    if cfg.algo.name != "td3":
+        return actor
+    sigma = float(cfg.algo.exploration_sigma)
+    noise = AdditiveGaussianModule(
+        env.full_action_spec_unbatched["action"].to(next(actor.parameters()).device),
+        sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1,
+    )
+    return TensorDictSequential(actor, noise)
+
+
 def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic | ValueOperator:
-    """``algo=vdrl``: the diffusion critic; ``algo=sac``: TorchRL's Q(s, a) MLP with the same cells."""
+    """``algo=vdrl``: the diffusion critic. ``sac`` and ``td3``: TorchRL's Q(s, a) MLP with the same cells;
+    ``tqc``: the same MLP with ``algo.num_quantiles`` outputs (return quantiles)."""
     obs_dim, act_dim = _dims(env)
-    if cfg.algo.name == "sac":
+    if cfg.algo.name in ("sac", "td3", "tqc"):
         return ValueOperator(
             MLP(
                 in_features=obs_dim + act_dim,
-                out_features=1,
+                out_features=cfg.algo.num_quantiles if cfg.algo.name == "tqc" else 1,
                 num_cells=list(cfg.network.critic_cells),
                 activation_class=activation_class(cfg.network.critic_activation),
                 device=device,
@@ -122,11 +176,17 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
 def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[LossModule, SoftUpdate]:
     """The loss and its target updater (a TorchRL ``SoftUpdate`` at rate ``optim.tau``)."""
     algo = cfg.algo
-    if algo.name == "sac":
-        loss = SACLoss(
-            actor, critic, num_qvalue_nets=algo.num_value_nets, alpha_init=algo.alpha_init,
-            action_spec=actor.spec["action"],
-        )
+    if algo.name in ("sac", "td3", "tqc"):
+        if algo.name == "sac":
+            loss = SACLoss(actor, critic, num_qvalue_nets=algo.num_value_nets, alpha_init=algo.alpha_init,
+                           action_spec=actor.spec["action"])
+        elif algo.name == "tqc":
+            loss = TQCLoss(actor, critic, num_qvalue_nets=algo.num_value_nets, alpha_init=algo.alpha_init,
+                           top_quantiles_to_drop_per_net=algo.top_quantiles_to_drop_per_net,
+                           action_spec=actor.spec["action"])
+        else:
+            loss = TD3Loss(actor, critic, num_qvalue_nets=algo.num_value_nets, policy_noise=algo.policy_noise,
+                           noise_clip=algo.noise_clip, action_spec=actor[-1].spec["action"])
         loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.optim.gamma)
         return loss, SoftUpdate(loss, tau=cfg.optim.tau)
     loss = VDRLLoss(
@@ -145,23 +205,25 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
 
 def make_optimizers(cfg: Any, loss: LossModule) -> dict[str, torch.optim.Optimizer]:
     optim = cfg.optim
-    critic_params = loss.qvalue_network_params if isinstance(loss, SACLoss) else loss.value_network_params
+    critic_params = loss.value_network_params if isinstance(loss, VDRLLoss) else loss.qvalue_network_params
     optimizers = {
         "actor": torch.optim.Adam(loss.actor_network_params.values(True, True), lr=optim.actor_lr),
         "critic": torch.optim.Adam([p for p in critic_params.values(True, True) if p.requires_grad], lr=optim.critic_lr),
     }
-    if isinstance(loss, SACLoss) or loss.entropy:
+    if isinstance(loss, SACLoss) or (isinstance(loss, VDRLLoss) and loss.entropy):  # TQCLoss is a SACLoss
         optimizers["alpha"] = torch.optim.Adam([loss.log_alpha], lr=optim.alpha_lr)
     return optimizers
 
 
 def make_q_estimate(cfg: Any, loss: LossModule):
-    """Q_est(s, a) for the value-bias metric, from each algorithm's own critics: min over the ensemble of
-    the mean of ``eval.q_samples`` return samples for VDRL, min over the Q networks for SAC."""
+    """Q_est(s, a) for the value-bias metric, from each algorithm's own critics, as each one's policy sees it:
+    VDRL, the min over the ensemble of the mean of ``eval.q_samples`` return samples; SAC and TD3, the min over
+    the Q networks (their Bellman target's rule); TQC, the mean of every critic's quantiles (what its actor
+    maximises; the truncation of the top quantiles applies to its targets only)."""
     if isinstance(loss, VDRLLoss):
         return lambda observation, action: loss.q_estimate(observation, action, cfg.eval.q_samples)
 
-    def sac_q(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def q_networks(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         net = loss.qvalue_network
 
         def member(params):
@@ -169,9 +231,12 @@ def make_q_estimate(cfg: Any, loss: LossModule):
                 return net.module(torch.cat([observation, action], -1))
 
         with torch.no_grad():
-            return torch.vmap(member)(loss.qvalue_network_params).min(0).values.squeeze(-1)
+            values = torch.vmap(member)(loss.qvalue_network_params)  # [nets, batch, outputs]
+        if isinstance(loss, TQCLoss):
+            return values.mean((0, -1))
+        return values.min(0).values.squeeze(-1)
 
-    return sac_q
+    return q_networks
 
 
 def make_replay_buffer(cfg: Any, device: torch.device, scratch_dir: str | None = None) -> TensorDictReplayBuffer:
@@ -185,10 +250,10 @@ def make_replay_buffer(cfg: Any, device: torch.device, scratch_dir: str | None =
     return TensorDictReplayBuffer(storage=storage, batch_size=rb.batch_size)
 
 
-def make_collector(cfg: Any, actor: ProbabilisticActor, total_frames: int, init_random_frames: int, seed: int, device: torch.device) -> Collector:
+def make_collector(cfg: Any, policy: TensorDictModule, total_frames: int, init_random_frames: int, seed: int, device: torch.device) -> Collector:
     return Collector(
         lambda: make_env(cfg, seed),
-        actor,
+        policy,
         frames_per_batch=cfg.collector.frames_per_batch,
         total_frames=total_frames,
         init_random_frames=init_random_frames,
