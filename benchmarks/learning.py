@@ -43,8 +43,8 @@ class Budget:
 
 # Short budgets: the pendulums are solved by SAC within them, Hopper is well on its way (the paper trains 800k).
 BUDGETS = {
-    "InvertedPendulum": Budget(frames=10_000, init_random_frames=1_000, eval_interval=1_000),
-    "InvertedDoublePendulum": Budget(frames=20_000, init_random_frames=2_000, eval_interval=2_000),
+    "InvertedPendulum": Budget(frames=10_000, init_random_frames=1_000, eval_interval=1_000, seeds=(0, 1, 2)),
+    "InvertedDoublePendulum": Budget(frames=20_000, init_random_frames=2_000, eval_interval=2_000, seeds=(0, 1, 2)),
     "Hopper": Budget(frames=30_000, init_random_frames=5_000, eval_interval=5_000),
 }
 # Relative cost of one frame, to start the longest runs first (measured: a VDRL update is ~3x a SAC update).

@@ -56,6 +56,18 @@ def test_swept_keys_become_groups(tmp_path):
     assert labels == ["vdrl diffusion.steps=10", "vdrl diffusion.steps=5"]
 
 
+def test_an_algos_own_keys_do_not_split_the_comparison(tmp_path):
+    """Only keys that vary within an algo's runs label groups: vdrl's algo.selection, absent from sac's config,
+    does not; a sweep of algo.selection does."""
+    for seed in range(2):
+        _run(tmp_path, "Ant", "sac", seed, [(10, 1.0)], biases=(0.0,), extra={"algo": {"name": "sac", "alpha_init": 1.0}})
+        for rule in ("min", "mean"):
+            _run(tmp_path / rule, "Ant", "vdrl", seed, [(10, 2.0)], biases=(0.0,),
+                 extra={"algo": {"name": "vdrl", "selection": rule}})
+    labels = sorted(s["label"] for s in report([tmp_path], tmp_path / "out"))
+    assert labels == ["sac", "vdrl algo.selection=mean", "vdrl algo.selection=min"]
+
+
 def test_no_runs_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="No runs"):
         report([tmp_path], tmp_path / "out")

@@ -1,8 +1,8 @@
 """Tables and curves from TensorBoard runs: ``python -m torchrl_vdrl.report <dir> [<dir> ...] --out report``.
 
 Finds every run under the given directories (a directory with ``config.yaml`` and ``tb/``), groups them by
-env, algo and every config key that differs between runs (a swept ``diffusion.steps``, say), with seeds as
-the replicates, and writes to ``--out``:
+env, algo and every config key that differs between an algo's runs of an env (a swept ``diffusion.steps``,
+say), with seeds as the replicates, and writes to ``--out``:
 
 - ``report.md``: the paper's Table 1 form (best point of the seed-mean ``eval/return_mean`` curve, ± the std
   over seeds at that point), the final return (mean ± std over seeds of each seed's last evaluation), its
@@ -69,18 +69,20 @@ def find_runs(roots: list[Path]) -> list[Run]:
 
 
 def group_runs(runs: list[Run]) -> list[Group]:
-    """Within each env, runs that differ only in their seed form one group, labelled by the algo and the
-    config keys that vary between that env's runs."""
-    by_env: dict[str, list[Run]] = defaultdict(list)
+    """Runs of one env and algo that differ only in their seed form one group, labelled by the algo and the
+    config keys that vary between that env's runs of that algo (an algo's own keys, ``algo.selection`` say,
+    vary between algos by construction and label nothing)."""
+    by_env_algo: dict[tuple[str, str], list[Run]] = defaultdict(list)
     for run in runs:
-        by_env[str(run.config.get("env.label", run.config.get("env.name")))].append(run)
+        env = str(run.config.get("env.label", run.config.get("env.name")))
+        by_env_algo[env, str(run.config.get("algo.name"))].append(run)
     groups: dict[tuple, Group] = {}
-    for env, env_runs in by_env.items():
-        keys = sorted({k for r in env_runs for k in r.config})
-        varying = [k for k in keys if not k.startswith(IGNORED_KEYS) and k not in ("env.name", "env.label", "algo.name")
-                   and len({repr(r.config.get(k)) for r in env_runs}) > 1]
-        for run in env_runs:
-            label = " ".join([str(run.config.get("algo.name"))] + [f"{k}={run.config.get(k)}" for k in varying])
+    for (env, algo), same in by_env_algo.items():
+        keys = sorted({k for r in same for k in r.config})
+        varying = [k for k in keys if not k.startswith(IGNORED_KEYS) and k not in ("env.name", "env.label")
+                   and len({repr(r.config.get(k)) for r in same}) > 1]
+        for run in same:
+            label = " ".join([algo] + [f"{k}={run.config.get(k)}" for k in varying])
             groups.setdefault((env, label), Group(env, label)).runs.append(run)
     return sorted(groups.values(), key=lambda g: (g.env, g.label))
 
