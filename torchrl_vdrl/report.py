@@ -104,7 +104,7 @@ def bootstrap_ci(values: np.ndarray, statistic=iqm, resamples: int = 2000, seed:
 
 def _curves(group: Group, tag: str = "eval/return_mean") -> tuple[np.ndarray, np.ndarray]:
     """Steps common to every seed, and a [seeds, steps] array of values."""
-    series = [dict((s, v) for s, v, _ in run.scalars.get(tag, [])) for run in group.runs]
+    series = [{s: v for s, v, _ in run.scalars.get(tag, [])} for run in group.runs]
     steps = sorted(set.intersection(*(set(s) for s in series))) if series else []
     return np.array(steps), np.array([[s[t] for t in steps] for s in series])
 
