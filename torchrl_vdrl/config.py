@@ -71,12 +71,12 @@ def validate_config(cfg: Any) -> None:
     if cfg.algo.name == "vdrl":
         _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
         _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
-    if cfg.algo.name != "td3":
-        _check(cfg, "algo.alpha_init", lambda v: _number(v) and v > 0, "a number > 0")
-    if cfg.algo.name == "td3":
+    if cfg.algo.name == "td3":  # the one algorithm without an entropy temperature
         for key in ("algo.policy_noise", "algo.noise_clip", "algo.exploration_sigma"):
             _check(cfg, key, lambda v: _number(v) and v >= 0, "a number >= 0")
         _check(cfg, "algo.policy_delay", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+    else:
+        _check(cfg, "algo.alpha_init", lambda v: _number(v) and v > 0, "a number > 0")
     if cfg.algo.name == "tqc":
         _check(cfg, "algo.num_quantiles", lambda v: _integer(v) and v >= 1, "an integer >= 1")
         quantiles = cfg.algo.num_quantiles
