@@ -45,7 +45,7 @@ class Budget:
 BUDGETS = {
     "InvertedPendulum": Budget(frames=10_000, init_random_frames=1_000, eval_interval=1_000, seeds=(0, 1, 2)),
     "InvertedDoublePendulum": Budget(frames=20_000, init_random_frames=2_000, eval_interval=2_000, seeds=(0, 1, 2)),
-    "Hopper": Budget(frames=30_000, init_random_frames=5_000, eval_interval=5_000),
+    "Hopper": Budget(frames=50_000, init_random_frames=5_000, eval_interval=5_000, seeds=(0, 1, 2)),
 }
 # Relative cost of one frame, to start the longest runs first (measured: a VDRL update is ~3x a SAC update).
 COST = {"vdrl": 3.0, "sac": 1.0, "td3": 1.0, "tqc": 1.5}

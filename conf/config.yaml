@@ -38,6 +38,7 @@ diffusion:
   steps: 10                    # paper: T
   schedule: cosine             # paper: cosine (linear and vp for the Figure 2 ablation)
   time_embed_dim: 16           # ours (Diffusion-QL)
+  location_head: true          # ours: the denoiser is centred on a learned location m(s, a)
   clip_denoised: 5.0           # ours: clamp of the predicted x_0, in target standard deviations
   normalize_returns: true      # ours: diffuse (Z - running mean) / running std of the targets
   normalizer_momentum: 0.01    # ours

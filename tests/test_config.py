@@ -3,7 +3,9 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from torchrl_vdrl.config import ConfigError, validate_config
 
@@ -41,9 +43,11 @@ def test_default_config_is_valid_and_fast_to_check():
         ("eval.interval=0", "eval.interval"),
         ("checkpoint.interval=-10", "checkpoint.interval"),
         ("algo.selection=max", "algo.selection"),
+        ("algo.coupling=paired", "algo.coupling"),
+        ("diffusion.location_head=maybe", "diffusion.location_head"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
-        ("device=cuda", "device"),
+        pytest.param("device=cuda", "device", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")),
         ("device=tpu", "device"),
         ("network.critic_activation=swish2", "network.critic_activation"),
     ],
@@ -71,3 +75,38 @@ def test_bad_baseline_value_names_the_key(algo, override, key):
 def test_misspelled_key_is_refused_by_hydra():
     with pytest.raises(Exception, match="diffusion.stepz"):
         config("diffusion.stepz=10")
+
+
+def _leaf_keys(node, prefix=""):
+    for key, value in node.items():
+        path = f"{prefix}{key}"
+        if OmegaConf.is_dict(value):
+            yield from _leaf_keys(value, path + ".")
+        else:
+            yield path
+
+
+BAD_VALUES = ("not-a-value", -7, 0.5, None, [], "a/b", "")  # each key must refuse at least one of these
+
+
+@pytest.mark.parametrize("algo", ["vdrl", "sac", "td3", "tqc"])
+def test_every_config_key_is_validated(algo):
+    """Every leaf of the composed config (hydra's own keys aside) refuses some bad value with its name."""
+    base = config(f"algo={algo}")
+    unchecked = []
+    for key in _leaf_keys(OmegaConf.masked_copy(base, [k for k in base if k != "hydra"])):
+        if key == "device" and torch.cuda.is_available():
+            continue
+        refused = False
+        for bad in BAD_VALUES:
+            cfg = config(f"algo={algo}")
+            OmegaConf.update(cfg, key, bad, force_add=False)
+            try:
+                validate_config(cfg)
+            except ConfigError as error:
+                assert f"config key {key}=" in str(error), (key, bad, str(error))
+                refused = True
+                break
+        if not refused:
+            unchecked.append(key)
+    assert not unchecked, f"keys that accept every bad value: {unchecked}"

@@ -34,6 +34,30 @@ def test_untrained_critic_samples_standard_normal_around_running_mean():
     assert 7.0 < z.std().item() < 10.0
 
 
+def test_location_head_shifts_the_samples_and_centres_the_loss():
+    """With m(s, a) = c everywhere, a sample is the location-free chain's sample plus c (normalised units),
+    and eq. 10 sees y - c: the same loss as the location-free critic on targets shifted by -c scale."""
+    torch.manual_seed(0)
+    with_head = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(10))
+    without = DiffusionCritic(DenoisingMLP(3, 2, (16, 16), location_head=False), NoiseSchedule(10))
+    without.load_state_dict({k: v for k, v in with_head.state_dict().items() if "location_net" not in k})
+    torch.nn.init.normal_(with_head.denoiser.body[-1].weight, std=0.5)
+    without.denoiser.body[-1].weight.data.copy_(with_head.denoiser.body[-1].weight)
+    for critic in (with_head, without):
+        critic.normalizer.update_(torch.tensor([[90.0], [110.0]]))  # loc 100, scale 10
+    torch.nn.init.constant_(with_head.denoiser.location_net[-1].bias, 2.0)
+    obs, act, noise = torch.randn(6, 3), torch.randn(6, 2), torch.randn(10, 3, 6, 1)
+    torch.testing.assert_close(with_head.sample(obs, act, 3, noise=noise), without.sample(obs, act, 3, noise=noise) + 20.0)
+    target, t, eps = torch.randn(6, 1) * 10 + 100, torch.randint(0, 10, (6,)), torch.randn(6, 1)
+    torch.testing.assert_close(
+        with_head.denoising_loss(obs, act, target, t=t, noise=eps, update_normalizer=False),
+        without.denoising_loss(obs, act, target - 20.0, t=t, noise=eps, update_normalizer=False),
+    )
+    with_head.denoising_loss(obs, act, target).sum().backward()
+    assert with_head.denoiser.location_net[-1].bias.grad.abs() > 0  # eq. 10 trains the location too
+    assert without.denoiser.location(obs, act) is None
+
+
 def test_normalizer_pools_batches_exactly_during_warm_up():
     norm = ReturnNormalizer(momentum=0.01)
     a, b = torch.randn(64, 1) * 3 + 7, torch.randn(64, 1) * 0.5 - 2

@@ -12,8 +12,9 @@ from .conftest import make_batch, make_tanh_actor
 
 def _members(activation=nn.Mish):
     critics = [DiffusionCritic(DenoisingMLP(3, 2, (16, 16), activation=activation), NoiseSchedule(4)) for _ in range(3)]
-    for critic in critics:  # non-zero output layers, so that every layer matters
+    for critic in critics:  # non-zero output layers, so that every layer (and the location head) matters
         nn.init.normal_(critic.denoiser.body[-1].weight, std=0.3)
+        nn.init.normal_(critic.denoiser.location_net[-1].weight, std=0.3)
     critics[0].normalizer.update_(torch.randn(32, 1) * 20 + 100)
     params = TensorDict.from_modules(*[c.denoiser for c in critics]).clone()
     for key, value in params.items(True, True):

@@ -15,6 +15,9 @@ def setup():
         for p in critic.denoiser.body[-1].parameters():
             torch.nn.init.normal_(p, std=0.5)
         critic.normalizer.update_(torch.randn(64, 1) * 10 + 50)
+        # the target statistics lag the online ones (as after Polyak averaging): a test can tell which is used
+        critic.normalizer.target_loc.sub_(20.0)
+        critic.normalizer.target_var.mul_(4.0)
     params = TensorDict.from_modules(*[c.denoiser for c in critics])
     return critics, params, make_deterministic_actor()
 
@@ -39,7 +42,7 @@ def test_min_target_is_reward_plus_discounted_smallest_sample(setup):
     target = _target(setup, "min", data, seed=3)
     torch.manual_seed(3)
     next_action = actor(data["next"].clone())["action"]
-    samples = ensemble_sample(critics[0], params, data["next", "observation"], next_action)[:, 0]
+    samples = ensemble_sample(critics[0], params, data["next", "observation"], next_action, target=True, coupling="shared")[:, 0]
     torch.testing.assert_close(target, data["next", "reward"] + 0.99 * samples.min(0).values)
 
 
@@ -69,11 +72,82 @@ def test_next_action_comes_from_the_given_actor_params(setup):
     torch.manual_seed(5)
     target = SampleSelectionTarget(actor, critics[0])(data.clone(), value_params=params, actor_params=zero_actor)
     torch.manual_seed(5)
-    samples = ensemble_sample(critics[0], params, data["next", "observation"], torch.zeros(16, 2))[:, 0]
+    samples = ensemble_sample(critics[0], params, data["next", "observation"], torch.zeros(16, 2), target=True, coupling="shared")[:, 0]
     torch.testing.assert_close(target["value_target"], data["next", "reward"] + 0.99 * samples.min(0).values)
+
+
+def test_target_critics_denormalise_with_the_target_statistics(setup):
+    """The regression test of the -1e18 runaway: target weights are de-normalised with the statistics they
+    were trained under (the Polyak-averaged ones), unless told otherwise."""
+    critics, params, actor = setup
+    data = make_batch(16)
+    torch.manual_seed(6)
+    lagged = SampleSelectionTarget(actor, critics[0])(data.clone(), value_params=params)["value_target"]
+    torch.manual_seed(6)
+    online = SampleSelectionTarget(actor, critics[0], target_statistics=False)(data.clone(), value_params=params)["value_target"]
+    normalizer = critics[0].normalizer
+    # the same normalised samples, mapped back with each set of statistics
+    raw_lagged = (lagged - data["next", "reward"]) / 0.99
+    raw_online = (online - data["next", "reward"]) / 0.99
+    torch.testing.assert_close((raw_lagged - normalizer.target_loc) / normalizer.target_scale,
+                               (raw_online - normalizer.loc) / normalizer.scale, rtol=1e-4, atol=1e-4)
+    assert (raw_lagged - raw_online).abs().mean() > 5
 
 
 def test_unknown_selection_lists_allowed(setup):
     critics, _, actor = setup
     with pytest.raises(ValueError, match="'max'.*min.*mean.*independent"):
         SampleSelectionTarget(actor, critics[0], selection="max")
+
+
+def _spread_critics(scale):
+    """Two identical untrained critics: each samples about N(50, (0.8 scale)^2) (see test_critic)."""
+    critic = make_critic()
+    critic.normalizer.update_(torch.tensor([[50.0 - scale], [50.0 + scale]]))
+    params = TensorDict.from_modules(critic.denoiser, critic.denoiser)
+    return critic, params
+
+
+@pytest.mark.parametrize("coupling", ["shared", "independent"])
+def test_pessimism_of_the_min_follows_the_spread_only_for_independent_draws(coupling):
+    """E[min] - E[mean] of eq. 11's target over two critics with the same distribution: about -0.56 of the
+    samples' spread for independent draws (it shrinks with the spread), zero for shared chain noise."""
+    data = make_batch(4000)
+    data["next", "reward"].zero_()
+    gaps = []
+    for scale in (10.0, 2.0):
+        critic, params = _spread_critics(scale)
+        target = SampleSelectionTarget(make_deterministic_actor(), critic, coupling=coupling, selection="min")
+        mean = SampleSelectionTarget(make_deterministic_actor(), critic, coupling=coupling, selection="mean")
+        torch.manual_seed(0)
+        low = target(data.clone(), value_params=params)["value_target"]
+        torch.manual_seed(0)
+        average = mean(data.clone(), value_params=params)["value_target"]
+        spread = 0.99 * critic.sample(torch.randn(4000, 3), torch.randn(4000, 2)).std()
+        gaps.append(((low - average).mean() / spread).item())
+    if coupling == "shared":
+        assert gaps == [0.0, 0.0]
+    else:
+        # two independent draws of one distribution: E[min] = mean - sigma / sqrt(pi) for Gaussians, so the
+        # pessimism in return units is proportional to the spread (here 10 and 2)
+        for gap in gaps:
+            assert gap == pytest.approx(-1 / torch.pi**0.5, abs=0.06)
+
+
+def test_shared_noise_gives_each_member_its_own_exact_draw():
+    """Coupling changes the joint law only: member i's shared-noise sample is critic i's own chain on that noise."""
+    critics = [make_critic() for _ in range(2)]
+    for critic in critics:
+        torch.nn.init.normal_(critic.denoiser.body[-1].weight, std=0.5)
+    critics[1].normalizer.load_state_dict(critics[0].normalizer.state_dict())
+    params = TensorDict.from_modules(*[c.denoiser for c in critics])
+    obs, act = torch.randn(8, 3), torch.randn(8, 2)
+    torch.manual_seed(4)
+    shared = ensemble_sample(critics[0], params, obs, act, 2, coupling="shared")
+    torch.manual_seed(4)
+    noise = torch.randn(1, critics[0].num_steps, 2, 8, 1)[0]
+    for i, critic in enumerate(critics):
+        torch.testing.assert_close(shared[i], critic.sample(obs, act, 2, noise=noise), rtol=1e-5, atol=1e-4)
+    assert not torch.allclose(shared[0], shared[1])
+    with pytest.raises(ValueError, match="'paired'.*shared.*independent"):
+        ensemble_sample(critics[0], params, obs, act, coupling="paired")

@@ -9,6 +9,7 @@ from __future__ import annotations
 from numbers import Number
 from typing import Any
 
+from .ensemble import COUPLINGS
 from .schedule import SCHEDULE_KINDS
 from .target import SELECTION_RULES
 
@@ -48,7 +49,12 @@ def validate_config(cfg: Any) -> None:
     """Raises :class:`ConfigError` on the first bad value of a recipe config."""
     _check(cfg, "algo.name", lambda v: v in ALGORITHMS, f"one of {ALGORITHMS}")
     _check(cfg, "env.name", _known_env, "a registered gymnasium id such as Walker2d-v5")
+    _check(cfg, "env.label", lambda v: isinstance(v, str) and v != "" and "/" not in v, "a non-empty name without '/'")
     _check(cfg, "seed", _integer, "an integer")
+    _check(cfg, "resume", lambda v: v is None or (isinstance(v, str) and v != ""), "null or a run directory")
+    for key in ("compile", "cudagraphs", "replay_buffer.on_disk", "diffusion.normalize_returns", "diffusion.location_head"):
+        _check(cfg, key, lambda v: isinstance(v, bool), "true or false")
+    _check(cfg, "debug.nan_reward_at_frame", lambda v: v is None or (_integer(v) and v >= 0), "null or an integer >= 0")
     _check(cfg, "device", _device, "'auto', 'cpu', 'cuda' or 'cuda:<index>', and CUDA must be present for cuda")
     for key in ("collector.total_frames", "collector.frames_per_batch"):
         _check(cfg, key, lambda v: _integer(v) and v > 0, "a positive integer")
@@ -70,7 +76,9 @@ def validate_config(cfg: Any) -> None:
     _check(cfg, "algo.num_value_nets", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     if cfg.algo.name == "vdrl":
         _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
+        _check(cfg, "algo.coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
         _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+        _check(cfg, "algo.entropy", lambda v: isinstance(v, bool), "true or false")
     if cfg.algo.name == "td3":  # the one algorithm without an entropy temperature
         for key in ("algo.policy_noise", "algo.noise_clip", "algo.exploration_sigma"):
             _check(cfg, key, lambda v: _number(v) and v >= 0, "a number >= 0")

@@ -5,6 +5,23 @@ A return sample is drawn by starting from x_T ~ N(0, 1) and applying T reverse s
 x_{t-1} ~ N(mu_theta(x_t, t, s, a), sigma_t^2) whose mean is the DDPM posterior mean around the x_0
 implied by the predicted noise. The chain runs in the normalised space of ``ReturnNormalizer`` and the
 result is mapped back to raw returns, so the critic works on returns of any scale.
+
+The noise predictor is parametrised (the paper says only "an MLP"; both choices are ours, measured on
+MDPs with known Q, ``benchmarks/policy_evaluation.py``):
+
+    eps_theta(x_t, t, s, a) = sqrt(1 - ab_t) u_t + r_theta(u_t, t, s, a),   u_t = x_t - sqrt(ab_t) m_theta(s, a)
+
+- the **prior term** sqrt(1 - ab_t) u_t is the exact noise prediction for N(0, 1) data, so an untrained
+  critic (r_theta's output layer at zero) samples a standard normal instead of noise amplified by
+  1 / sqrt(ab_T) (see :meth:`DiffusionCritic.noise_prediction`);
+- the **location** m_theta(s, a) (``DenoisingMLP(location_head=True)``) centres the diffusion on a learned
+  function of (s, a) alone: the chain runs on u = x - m, and a sample is m + u. Eq. 10 is unchanged (it is
+  the same noise-prediction loss for this eps_theta). Without it, the MLP must learn the mean as a
+  product of a step-dependent slope and (s, a); at T = 10 it falls back on copying x_t, whose noise at
+  the last step (sqrt(1 - ab_1) = 0.17 for the cosine schedule) becomes sample spread, and its estimates
+  shrink toward the normaliser's mean. Fitting the true Q of a linear-quadratic MDP (no bootstrap, 3 000
+  updates, 2x64), the location cut the mean absolute error from 0.91 to 0.19 and the spread from 1.0 to
+  0.14 (a regression MLP on the same batches: 0.51).
 """
 from __future__ import annotations
 
@@ -32,8 +49,9 @@ class DiffusionCritic(TensorDictModuleBase):
         normalizer: the :class:`ReturnNormalizer` mapping raw returns to the diffused space; defaults
             to running target statistics with momentum 0.01. Paper-silent choice, see its module doc.
         clip_denoised: the predicted x_0 is clamped to ``[-clip_denoised, clip_denoised]`` at every
-            reverse step, in the *normalised* space (Diffusion-QL clamps to the action bounds; returns
-            have none, so we clamp at 5 standard deviations of the targets). ``None`` disables it.
+            reverse step, in the *normalised* space, around the location m(s, a) when the denoiser has one
+            (Diffusion-QL clamps to the action bounds; returns have none, so we clamp at 5 standard
+            deviations of the targets). ``None`` disables it.
             Clipping matters most at the first reverse step of the cosine schedule, where
             1 / sqrt(alpha_bar_T) amplifies the noise-prediction error by a factor of about 100.
 
@@ -107,18 +125,26 @@ class DiffusionCritic(TensorDictModuleBase):
             noise = torch.randn(
                 self.num_steps, num_samples, *condition.shape[:-1], 1, device=condition.device, dtype=condition.dtype
             )
-        return self.reverse_chain(self.denoiser, condition, time_features, noise, target=target)
+        location = self.denoiser.location(observation, action)
+        return self.reverse_chain(self.denoiser, condition, time_features, noise, target=target, location=location)
 
     def reverse_chain(
-        self, denoiser, condition: torch.Tensor, time_features: torch.Tensor, noise: torch.Tensor, target: bool = False
+        self,
+        denoiser,
+        condition: torch.Tensor,
+        time_features: torch.Tensor,
+        noise: torch.Tensor,
+        target: bool = False,
+        location: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Eq. 4 from precomputed features: x_T = noise[0], then T reverse steps, mapped back to raw returns.
+        """Eq. 4 from precomputed features: x_T = noise[0], then T reverse steps, shifted by ``location``
+        (m(s, a), broadcast against the samples) and mapped back to raw returns.
 
         ``denoiser`` is this critic's denoiser or a batched stand-in for an ensemble of them
         (``torchrl_vdrl.ensemble``): only ``denoise`` is called, and shapes broadcast.
         """
         schedule = self.schedule
-        x = noise[0]
+        x = noise[0]  # u_T: the chain runs on u = x - m(s, a), see the module doc
         for t in reversed(range(schedule.num_steps)):
             residual = denoiser.denoise(x, condition + time_features[t])
             # x_0 implied by eps_theta = sqrt(1 - ab_t) x_t + residual (see noise_prediction), folded:
@@ -128,6 +154,8 @@ class DiffusionCritic(TensorDictModuleBase):
             if self.clip_denoised is not None:
                 x0 = x0.clamp(-self.clip_denoised, self.clip_denoised)
             x = schedule.posterior_step(x0, x, t, noise[t])
+        if location is not None:
+            x = x + location
         return self.normalizer.denormalize(x, target=target)
 
     def denoising_loss(
@@ -142,7 +170,8 @@ class DiffusionCritic(TensorDictModuleBase):
     ) -> torch.Tensor:
         """Eq. 10 per element, shape ``[*batch]``: || eps - eps_theta(sqrt(ab_t) y + sqrt(1 - ab_t) eps, t, s, a) ||^2
         with y the normalised ``target_return`` (shape ``[*batch, 1]``), t uniform over the T steps and
-        eps standard normal (``t`` of shape ``[*batch]`` and ``noise`` like the target may be given).
+        eps standard normal (``t`` of shape ``[*batch]`` and ``noise`` like the target may be given). With a
+        location head, eps_theta's input is centred: u_t = sqrt(ab_t) (y - m(s, a)) + sqrt(1 - ab_t) eps.
 
         In training mode, and unless ``update_normalizer=False``, the targets first update the
         normalisation statistics (the way batch norm updates its running statistics).
@@ -155,6 +184,9 @@ class DiffusionCritic(TensorDictModuleBase):
         if update_normalizer and self.training:
             self.normalizer.update_(target_return)
         y = self.normalizer.normalize(target_return.detach())
+        location = self.denoiser.location(observation, action)
+        if location is not None:
+            y = y - location  # the chain's variable is u = y - m(s, a)
         if t is None:
             t = torch.randint(0, self.num_steps, y.shape[:-1], device=y.device)
         if noise is None:

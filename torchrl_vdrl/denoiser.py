@@ -45,6 +45,9 @@ class DenoisingMLP(nn.Module):
         activation: the hidden activation class; the paper uses Mish for the value networks. The default
             is :class:`torchrl_vdrl.activations.Mish`, ``nn.Mish`` computed through one exponential.
         time_embed_dim: size of the sinusoidal embedding of t (Diffusion-QL uses 16).
+        location_head: give the denoiser a location m(s, a), an MLP of (s, a) alone with the same cells
+            (output layer zero at start), around which it denoises (see :class:`DiffusionCritic`).
+            ``False``: the plain conditional MLP.
 
     Examples:
         >>> net = DenoisingMLP(observation_dim=3, action_dim=2)
@@ -60,6 +63,7 @@ class DenoisingMLP(nn.Module):
         num_cells: Sequence[int] = (256, 256),
         activation: type[nn.Module] = Mish,
         time_embed_dim: int = 16,
+        location_head: bool = True,
     ) -> None:
         super().__init__()
         for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim)):
@@ -86,6 +90,12 @@ class DenoisingMLP(nn.Module):
             layers += [nn.Linear(w_in, w_out), activation()]
         layers.append(nn.Linear(num_cells[-1], 1))
         self.body = nn.Sequential(*layers)
+        self.location_net: nn.Sequential | None = None
+        if location_head:
+            head: list[nn.Module] = []
+            for w_in, w_out in zip((observation_dim + action_dim, *num_cells), num_cells):
+                head += [nn.Linear(w_in, w_out), activation()]
+            self.location_net = nn.Sequential(*head, nn.Linear(num_cells[-1], 1))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -101,13 +111,28 @@ class DenoisingMLP(nn.Module):
             nn.init.uniform_(block, -bound, bound)
         # The output layer starts at zero: with DiffusionCritic's prior term an untrained critic samples
         # the standard normal in its normalised space instead of amplified noise (see critic.py).
-        output = self.body[-1]
-        nn.init.zeros_(output.weight)
-        nn.init.zeros_(output.bias)
+        # The location starts at zero too: the untrained critic is centred on the normaliser's mean.
+        outputs = [self.body[-1]] + ([self.location_net[-1]] if self.location_net is not None else [])
+        for output in outputs:
+            nn.init.zeros_(output.weight)
+            nn.init.zeros_(output.bias)
 
     def condition(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The first-layer contribution of (s, a) and the first-layer bias, shape ``[*batch, width]``;
         constant along a chain."""
+        self._check(observation, action)
+        return torch.nn.functional.linear(
+            torch.cat([observation, action], dim=-1), self.condition_layer.weight, self.input_layer.bias
+        )
+
+    def location(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
+        """m(s, a), shape ``[*batch, 1]``, in the normalised return space; ``None`` without a location head."""
+        if self.location_net is None:
+            return None
+        self._check(observation, action)
+        return self.location_net(torch.cat([observation, action], dim=-1))
+
+    def _check(self, observation: torch.Tensor, action: torch.Tensor) -> None:
         if observation.shape[-1:] != (self.observation_dim,):
             raise ValueError(
                 f"observation has shape {tuple(observation.shape)}, but the denoiser expects a last "
@@ -123,9 +148,6 @@ class DenoisingMLP(nn.Module):
                 f"observation batch shape {tuple(observation.shape[:-1])} and action batch shape "
                 f"{tuple(action.shape[:-1])} differ."
             )
-        return torch.nn.functional.linear(
-            torch.cat([observation, action], dim=-1), self.condition_layer.weight, self.input_layer.bias
-        )
 
     def time_features(self, t: torch.Tensor) -> torch.Tensor:
         """The first-layer contribution of the step index t, shape ``[*t.shape, width]``."""

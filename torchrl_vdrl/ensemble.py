@@ -14,6 +14,14 @@ Two paths compute the same thing:
 
 All noise is drawn outside the batched call, one tensor for all members, so that both paths consume
 the same random numbers: ``tests/test_ensemble.py`` checks they agree in values and gradients.
+
+Coupling (``coupling="shared"``): every member runs its reverse chain on the *same* noise (x_T and the
+noise of every step). Each member's sample is still an exact draw of its own distribution; only their
+joint law changes. Where two members have learned the same distribution they return the same value, so
+a minimum over members (eq. 11) measures how much they *disagree*, as TD3's clipped double Q does, and
+not the spread of the return: the minimum of two independent draws of one distribution is below its
+mean by about 0.56 standard deviations (two Gaussians), a pessimism the bootstrap compounds by
+1 / (1 - gamma). ``"independent"`` draws each member's noise separately.
 """
 from __future__ import annotations
 
@@ -23,6 +31,8 @@ from tensordict import TensorDictBase
 from ._checks import check_count
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP
+
+COUPLINGS = ("shared", "independent")
 
 
 class _StackedDenoisingMLP:
@@ -51,6 +61,16 @@ class _StackedDenoisingMLP:
         bias = self.params.get(("input_layer", "bias")).unsqueeze(-2)
         return torch.baddbmm(bias, inputs.expand(n, *inputs.shape), weight).unsqueeze(1)
 
+    def location(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
+        """``[N, 1, B, 1]``: every member's m(s, a), or ``None`` without a location head."""
+        if self.module.location_net is None:
+            return None
+        n = self.params.batch_size[0]
+        h = torch.cat([observation, action], dim=-1).expand(n, *observation.shape[:-1], -1)
+        for index, layer in enumerate(self.module.location_net):
+            h = self._linear(("location_net", str(index)), h) if isinstance(layer, torch.nn.Linear) else layer(h)
+        return h.unsqueeze(1)
+
     def time_table(self, steps: torch.Tensor) -> torch.Tensor:
         """``[N, len(steps), W]``: the time features of every member at every step."""
         embedding = self.module.time_embedding
@@ -72,6 +92,11 @@ class _StackedDenoisingMLP:
         return h.view(n, k, b, 1)
 
 
+def check_coupling(coupling: str) -> None:
+    if coupling not in COUPLINGS:
+        raise ValueError(f"Unknown sample coupling {coupling!r}; allowed couplings are {COUPLINGS}.")
+
+
 def _flat(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return observation.reshape(-1, observation.shape[-1]), action.reshape(-1, action.shape[-1])
 
@@ -86,18 +111,23 @@ def ensemble_sample(
     noise: torch.Tensor | None = None,
     target: bool = False,
     reference: bool = False,
+    coupling: str = "independent",
 ) -> torch.Tensor:
     """Return samples of every member, shape ``[N, num_samples, *batch, 1]``.
 
     ``params`` holds the N members' denoiser weights, stacked along dim 0; ``noise``
-    (``[N, T, num_samples, *batch, 1]``) is drawn when ``None``. ``target=True``: the params are target
-    copies, de-normalised with the target statistics. ``reference=True`` takes the vmap path.
+    (``[N, T, num_samples, *batch, 1]``) is drawn when ``None``, one draw shared by all members with
+    ``coupling="shared"`` (see the module doc). ``target=True``: the params are target copies,
+    de-normalised with the target statistics. ``reference=True`` takes the vmap path.
     """
     check_count("num_samples", num_samples)
+    check_coupling(coupling)
     n = params.batch_size[0]
     batch = observation.shape[:-1]
     if noise is None:
-        noise = torch.randn(n, critic.num_steps, num_samples, *batch, 1, device=observation.device, dtype=observation.dtype)
+        members = 1 if coupling == "shared" else n
+        noise = torch.randn(members, critic.num_steps, num_samples, *batch, 1, device=observation.device, dtype=observation.dtype)
+        noise = noise.expand(n, *noise.shape[1:])
     if reference or not isinstance(critic.denoiser, DenoisingMLP):
 
         def member(member_params: TensorDictBase, member_noise: torch.Tensor) -> torch.Tensor:
@@ -111,7 +141,8 @@ def ensemble_sample(
     time_features = stacked.time_table(steps).transpose(0, 1).unsqueeze(2).unsqueeze(2)  # [T, N, 1, 1, W]
     flat_noise = noise.reshape(n, critic.num_steps, num_samples, -1, 1).transpose(0, 1)  # [T, N, K, B, 1]
     condition = stacked.condition(flat_observation, flat_action)
-    samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target)
+    location = stacked.location(flat_observation, flat_action)
+    samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target, location=location)
     return samples.view(n, num_samples, *batch, 1)
 
 
@@ -156,6 +187,9 @@ def ensemble_denoising_loss(
     stacked = _StackedDenoisingMLP(critic.denoiser, params)
     flat_observation, flat_action = _flat(observation, action)
     y = critic.normalizer.normalize(target_return.detach()).reshape(n, 1, -1, 1)
+    location = stacked.location(flat_observation, flat_action)
+    if location is not None:
+        y = y - location  # the chain's variable is u = y - m(s, a) (see critic.py)
     flat_t = t.reshape(n, 1, -1, 1)
     flat_noise = noise.reshape(n, 1, -1, 1)
     x_t = critic.schedule.q_sample(y, flat_t, flat_noise)

@@ -19,7 +19,7 @@ from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
 from ._checks import check_count
 from .critic import DiffusionCritic
-from .ensemble import ensemble_denoising_loss, ensemble_sample
+from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_sample
 from .target import SampleSelectionTarget
 
 REDUCTIONS = ("mean", "sum", "none")
@@ -62,7 +62,15 @@ class VDRLLoss(LossModule):
       deterministic or a diffusion actor) gets no entropy term whatever this says.
     - ``num_samples=1``: the Monte-Carlo size of eq. 13's expectation. One reparameterised sample is an
       unbiased gradient of each critic's mean and keeps the update's cost at one chain per critic.
-    - return normalisation and x_0 clipping live in :class:`DiffusionCritic`.
+    - ``coupling="shared"``: eq. 11 takes the minimum over one sample of each target critic but does not
+      say how the samples are drawn jointly. Drawn independently, the minimum is below the mean by about
+      0.56 standard deviations of the return distribution at every bootstrap, and 1 / (1 - gamma)
+      compounds it: on MDPs with known Q (``benchmarks/policy_evaluation.py``) the estimates settled far
+      below the truth. Drawn from the same chain noise, each sample is still an exact draw of its critic,
+      and the minimum only selects against the critics' disagreement, as TD3's clipped double Q does.
+      ``coupling="independent"`` gives the independent draws.
+    - return normalisation and x_0 clipping live in :class:`DiffusionCritic`, the denoiser's learned
+      location m(s, a) (the second fix of the known-Q benchmark) in :class:`DenoisingMLP`.
 
     Args:
         actor_network: a TorchRL actor that writes ``action`` (and ``action_log_prob`` for the entropy
@@ -75,6 +83,8 @@ class VDRLLoss(LossModule):
     Keyword Args:
         num_value_nets: N, the number of critics (2 in the paper).
         selection: the target's selection rule, ``"min"`` (eq. 11), ``"mean"`` or ``"independent"``.
+        coupling: ``"shared"``: the N critics sample from the same chain noise, in the target, the actor
+            loss and ``q_estimate`` (see above); ``"independent"``: separate noise per critic.
         num_samples: K, return samples per critic in the actor loss.
         entropy: whether to add SAC's entropy term with automatic temperature (see above).
         alpha_init: initial temperature.
@@ -146,6 +156,7 @@ class VDRLLoss(LossModule):
         *,
         num_value_nets: int = 2,
         selection: str = "min",
+        coupling: str = "shared",
         num_samples: int = 1,
         entropy: bool = True,
         alpha_init: float = 1.0,
@@ -163,7 +174,9 @@ class VDRLLoss(LossModule):
             raise ValueError(f"alpha_init must be > 0, got {alpha_init!r}.")
         if gamma is not None and not 0 < gamma <= 1:
             raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}.")
+        check_coupling(coupling)
         critics = self._ensemble_members(value_network, num_value_nets)
+        self.coupling = coupling
         self.num_value_nets = num_value_nets
         self.num_samples = num_samples
         self.reduction = reduction
@@ -189,7 +202,8 @@ class VDRLLoss(LossModule):
             self.register_buffer("target_entropy", torch.tensor(float(target_entropy)))
             self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
         self.__dict__["sample_selection"] = SampleSelectionTarget(
-            actor_network, critic, selection=selection, value_estimator=self.value_estimator, **self._target_keys()
+            actor_network, critic, selection=selection, coupling=coupling, value_estimator=self.value_estimator,
+            **self._target_keys()
         )
 
     def make_target_updater(self, tau: float = 0.005) -> SoftUpdate:
@@ -366,7 +380,7 @@ class VDRLLoss(LossModule):
         action = actor_td.get(keys.action)
         observation = tensordict.get(self.critic.in_keys[0])
         samples = ensemble_sample(
-            self.critic, self.value_network_params.detach(), observation, action, self.num_samples
+            self.critic, self.value_network_params.detach(), observation, action, self.num_samples, coupling=self.coupling
         )
         q_estimate = samples.mean(1).min(0).values.squeeze(-1)  # Eq. 13: min over critics of the MC mean
         loss = -q_estimate
@@ -395,5 +409,5 @@ class VDRLLoss(LossModule):
     ) -> torch.Tensor:
         """The estimated Q(s, a), shape ``[*batch]``: min over critics of the mean of ``num_samples`` draws."""
         params = self.target_value_network_params if target else self.value_network_params
-        samples = ensemble_sample(self.critic, params, observation, action, num_samples, target=target)
+        samples = ensemble_sample(self.critic, params, observation, action, num_samples, target=target, coupling=self.coupling)
         return samples.mean(1).min(0).values.squeeze(-1)

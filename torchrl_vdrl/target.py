@@ -19,7 +19,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.value import TD0Estimator, ValueEstimatorBase
 
 from .critic import DiffusionCritic
-from .ensemble import ensemble_sample
+from .ensemble import check_coupling, ensemble_sample
 
 SELECTION_RULES = ("min", "mean", "independent")
 
@@ -36,6 +36,10 @@ class SampleSelectionTarget(TensorDictModuleBase):
         selection: ``"min"`` (the paper): the lower of the N target samples; ``"mean"``: their average
             (an ablation without sample selection); ``"independent"``: each critic bootstraps from its
             own target sample, written with shape ``[*batch, N, 1]``.
+        coupling: ``"shared"`` (ours): the N target critics draw their samples from the same chain noise,
+            so that the minimum selects against their disagreement, not against the return's spread;
+            ``"independent"``: separate noise per critic. The paper does not say which; see
+            ``torchrl_vdrl.ensemble`` for why it matters.
         value_estimator: the TorchRL estimator that discounts; defaults to TD(0) with gamma = 0.99.
         action_key, log_prob_key, value_key, value_target_key: tensordict keys. ``value_key`` is where the
             selected next-state value is handed to the estimator.
@@ -61,6 +65,7 @@ class SampleSelectionTarget(TensorDictModuleBase):
         value_network: DiffusionCritic,
         *,
         selection: str = "min",
+        coupling: str = "shared",
         value_estimator: ValueEstimatorBase | None = None,
         action_key: NestedKey = "action",
         log_prob_key: NestedKey = "action_log_prob",
@@ -73,6 +78,8 @@ class SampleSelectionTarget(TensorDictModuleBase):
         if selection not in SELECTION_RULES:
             raise ValueError(f"Unknown selection rule {selection!r}; allowed rules are {SELECTION_RULES}.")
         self.selection = selection
+        check_coupling(coupling)
+        self.coupling = coupling
         self.actor_network = actor_network
         self.value_network = value_network
         self.value_estimator = value_estimator if value_estimator is not None else TD0Estimator(gamma=0.99, value_network=None)
@@ -121,7 +128,8 @@ class SampleSelectionTarget(TensorDictModuleBase):
         next_observation = tensordict.get(("next", self.value_network.in_keys[0]))
         next_action = next_td.get(self.action_key)
         next_samples = ensemble_sample(
-            self.value_network, value_params, next_observation, next_action, target=self.target_statistics
+            self.value_network, value_params, next_observation, next_action, target=self.target_statistics,
+            coupling=self.coupling,
         )[:, 0]
         next_value = self.select(next_samples)  # Eq. 11: sample selection
         if alpha is not None:

@@ -2,6 +2,7 @@
 name: vdrl
 num_value_nets: 2      # paper: double value diffusion
 selection: min         # paper: eq. 11 sample selection (mean | independent for ablations)
+coupling: shared       # ours: the critics' samples share their chain noise (independent: separate draws)
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
 entropy: true          # ours (DSAC-T): SAC entropy term, automatic temperature, target entropy -|A|
 alpha_init: 1.0        # ours

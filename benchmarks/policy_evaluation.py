@@ -1,0 +1,218 @@
+"""Does the diffusion critic estimate the value it is trained on? Critic-only training on MDPs whose Q is known.
+
+    python benchmarks/policy_evaluation.py                         # 4 MDPs x 3 seeds (~1.5 h on 2 cores)
+    python benchmarks/policy_evaluation.py --seeds 0 --variants default mean no_location independent previous
+    python benchmarks/policy_evaluation.py --mdps bimodal_chain --updates-scale 0.25 --out /tmp/pe
+
+On each MDP of ``torchrl_vdrl.known_q`` (linear-quadratic with a horizon, a chain with a self-loop under a
+deterministic and under a Gaussian policy, a chain whose last reward is a fair coin), the VDRL critics of every ``--variants`` entry and a regression twin critic (TorchRL's
+``TD3Loss``: clipped double Q, L2, the same 2x256 Mish nets) are trained through their real value losses on the
+*same* batches of off-policy transitions, evaluating a fixed policy. Printed and plotted over updates: the bias
+and mean absolute error of Q_est on a grid, the per-backup residual E[Z(s, a)] - E[y(s, a)], the sample spread,
+the action-gradient error, the min-of-samples pessimism E[min] - E[mean] of the targets, and, on the coin chain,
+the mass at each of the two true return atoms. At the end, every figure is checked against the targets of
+issue #10 (``TARGETS`` below). Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
+``<out>/report.md`` and ``<out>/*.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+@dataclass(frozen=True)
+class Budget:
+    updates: int
+    every: int
+    tau: float
+    samples: int = 16  # return samples per critic behind each estimate
+
+
+# Updates and Polyak rate per MDP: enough for the regression critic to settle. Values reach their fixed point
+# over about 1 / ((1 - gamma_eff) tau) updates (the self-loop: 1 000 updates per e-fold at tau = 0.1), so the
+# paper's tau = 0.005 would need 4x (20x on the chains) as many updates for the same fixed point; the
+# per-backup errors this benchmark measures do not depend on it (``--tau`` sets one rate for all). The coin
+# chain's estimates average 64 samples: its return is two atoms 4 apart, so 16 leave a Monte-Carlo error of
+# ~1% of mean |Q| in the bias.
+BUDGETS = {
+    "linear_quadratic": Budget(updates=8_000, every=1_000, tau=0.02),
+    "self_loop_chain": Budget(updates=6_000, every=1_000, tau=0.1),
+    "self_loop_chain_noisy_policy": Budget(updates=6_000, every=1_000, tau=0.1),
+    "bimodal_chain": Budget(updates=4_000, every=500, tau=0.02, samples=64),
+}
+VARIANTS = {
+    "default": {},  # VDRLLoss and DiffusionCritic defaults: eq. 11 min, shared chain noise
+    "mean": {"loss": {"selection": "mean"}},  # no sample selection
+    "no_location": {"denoiser": {"location_head": False}},  # the denoiser without its location m(s, a)
+    "independent": {"loss": {"coupling": "independent"}},  # separate chain noise per critic
+    "previous": {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}},  # before issue #10
+}
+# Issue #10's targets, on the final measurement, mean over seeds.
+RELATIVE_BIAS_DEFAULT, RELATIVE_BIAS_MEAN, REGRESSION_WITHIN = 0.05, 0.02, 0.02
+MODE_MASS, BETWEEN_MASS = 0.3, 0.2
+
+
+def run_one(mdp_name: str, seed: int, variants: list[str], budget: Budget, cells: list[int]) -> dict:
+    import torch
+
+    from torchrl_vdrl.known_q import MDPS, PolicyEvaluation
+
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    run = PolicyEvaluation(MDPS[mdp_name](), {v: VARIANTS[v] for v in variants}, num_cells=cells, tau=budget.tau,
+                           seed=seed, num_samples=budget.samples)
+    history = run.run(budget.updates, budget.every)
+    return {"mdp": mdp_name, "seed": seed, "tau": budget.tau, "seconds": time.perf_counter() - start, "history": history,
+            "mean_abs_q": run.true_q.abs().mean().item()}
+
+
+def _signature(result: dict) -> tuple:
+    """What makes two stored runs the same experiment."""
+    return result["mdp"], result["seed"], result["tau"], result["history"][-1]["step"], tuple(result["variants"])
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
+
+
+def _final(results: list[dict], mdp: str, critic: str, key: str) -> list[float]:
+    return [r["history"][-1][critic][key] for r in results if r["mdp"] == mdp and key in r["history"][-1][critic]]
+
+
+COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "grad_error", "mode_low", "mode_high", "between"]
+
+
+def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
+    """Markdown tables of the final figures (mean ± std over seeds) and the target checks."""
+    lines, checks = [], []
+    for mdp in sorted({r["mdp"] for r in results}):
+        seeds = sorted(r["seed"] for r in results if r["mdp"] == mdp)
+        first = results[[r["mdp"] for r in results].index(mdp)]
+        lines += [f"\n### {mdp} ({len(seeds)} seeds, {first['history'][-1]['step']} updates, tau {first['tau']})\n", "| critic | " + " | ".join(COLUMNS) + " |",
+                  "|---" * (len(COLUMNS) + 1) + "|"]
+        for critic in [*variants, "regression"]:
+            cells = []
+            for key in COLUMNS:
+                values = _final(results, mdp, critic, key)
+                cells.append("" if not values else "{:+.3f} ± {:.3f}".format(*_mean_std(values)))
+            lines.append(f"| {critic} | " + " | ".join(cells) + " |")
+        regression = abs(statistics.fmean(_final(results, mdp, "regression", "relative_bias")))
+
+        def check(name: str, ok: bool, text: str) -> None:
+            checks.append(f"[{'PASS' if ok else 'FAIL'}] {mdp}: {name}: {text}")
+
+        if "default" in variants:
+            default = statistics.fmean(_final(results, mdp, "default", "relative_bias"))
+            check("|bias| default <= regression", abs(default) <= regression, f"{abs(default):.2%} vs {regression:.2%}")
+            if regression <= REGRESSION_WITHIN:
+                check(f"|bias| default <= {RELATIVE_BIAS_DEFAULT:.0%}", abs(default) <= RELATIVE_BIAS_DEFAULT, f"{abs(default):.2%}")
+            else:
+                checks.append(f"[----] {mdp}: the regression critic is {regression:.2%} off (> {REGRESSION_WITHIN:.0%}): no 5% target here")
+            if _final(results, mdp, "default", "mode_low"):
+                low, high, between = (statistics.fmean(_final(results, mdp, "default", k)) for k in ("mode_low", "mode_high", "between"))
+                check("both modes", min(low, high) >= MODE_MASS and between <= BETWEEN_MASS,
+                      f"mass {low:.2f} / {high:.2f} at the atoms, {between:.2f} between (>= {MODE_MASS}, <= {BETWEEN_MASS})")
+        if "mean" in variants and regression <= REGRESSION_WITHIN:
+            mean = statistics.fmean(_final(results, mdp, "mean", "relative_bias"))
+            check(f"|bias| selection=mean <= {RELATIVE_BIAS_MEAN:.0%}", abs(mean) <= RELATIVE_BIAS_MEAN, f"{abs(mean):.2%}")
+    return "\n".join(lines), checks
+
+
+def plot(results: list[dict], variants: list[str], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    panels = [("relative_bias", "bias / mean |Q|"), ("spread", "sample spread"), ("pessimism", "E[min] - E[mean] of targets"),
+              ("residual", "E[Z] - E[y] per backup")]
+    for mdp in sorted({r["mdp"] for r in results}):
+        runs = [r for r in results if r["mdp"] == mdp]
+        fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
+        for ax, (key, title) in zip(axes, panels):
+            for critic in [*variants, "regression"]:
+                if key not in runs[0]["history"][-1][critic]:
+                    continue
+                steps = [h["step"] for h in runs[0]["history"]]
+                curves = [[h[critic][key] for h in r["history"]] for r in runs]
+                mean = [statistics.fmean(c) for c in zip(*curves)]
+                std = [statistics.pstdev(c) for c in zip(*curves)]
+                line, = ax.plot(steps, mean, label=critic)
+                ax.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
+                                color=line.get_color(), alpha=0.2)
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_title(title)
+            ax.set_xlabel("updates")
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"{mdp}: critic-only training, mean ± std over {len(runs)} seeds")
+        fig.tight_layout()
+        path = out / f"{mdp}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def main() -> None:
+    from torchrl_vdrl.known_q import MDPS
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--mdps", nargs="+", default=list(BUDGETS), choices=list(MDPS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--variants", nargs="+", default=["default", "mean", "previous"], choices=list(VARIANTS))
+    parser.add_argument("--tau", type=float, default=None, help="one Polyak rate for every MDP (default: BUDGETS)")
+    parser.add_argument("--updates-scale", type=float, default=1.0, help="multiplies every MDP's update budget")
+    parser.add_argument("--cells", nargs="+", type=int, default=[256, 256])
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=ROOT / "policy_evaluation")
+    args = parser.parse_args()
+
+    from tqdm import tqdm
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    store = args.out / "results.json"
+    done = json.loads(store.read_text()) if store.exists() else []
+    budgets = {}
+    for mdp in args.mdps:
+        b = BUDGETS[mdp]
+        budgets[mdp] = Budget(int(b.updates * args.updates_scale), max(1, int(b.every * args.updates_scale)),
+                              b.tau if args.tau is None else args.tau, b.samples)
+    wanted = {(m, s, budgets[m].tau, budgets[m].updates, tuple(args.variants)) for m in args.mdps for s in args.seeds}
+    # The longest runs first, so that the pool's last minutes are not one run on one core.
+    todo = sorted(wanted - {_signature(r) for r in done}, key=lambda job: (-job[3], job))
+    print(f"{len(todo)} runs to do ({len(args.mdps) * len(args.seeds) - len(todo)} already in {store})", flush=True)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with ProcessPoolExecutor(args.jobs) as pool, tqdm(total=len(todo), unit="run") as bar:
+        futures = {}
+        for mdp, seed, *_ in todo:
+            futures[pool.submit(run_one, mdp, seed, args.variants, budgets[mdp], args.cells)] = (mdp, seed)
+        for future in as_completed(futures):
+            result = {**future.result(), "variants": args.variants}
+            done.append(result)
+            store.write_text(json.dumps(done))
+            bar.write(f"{result['mdp']} seed {result['seed']}: {result['seconds'] / 60:.1f} min")
+            bar.update()
+    results = [r for r in done if _signature(r) in wanted]
+    tables, checks = report(results, args.variants)
+    paths = plot(results, args.variants, args.out)
+    rates = ", ".join(f"{m} {budgets[m].tau}" for m in args.mdps)
+    text = (f"# Known-Q policy evaluation (cells {args.cells}; tau: {rates})\n\nFinal measurement, mean ± std over seeds."
+            f"{tables}\n\n## Targets\n\n" + "\n".join(f"- {c}" for c in checks) + "\n\n"
+            + "\n".join(f"![{p.stem}]({p.name})" for p in paths) + "\n")
+    (args.out / "report.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,66 @@
+"""The known-Q MDPs (closed forms checked against their own Bellman equations) and fast policy-evaluation
+checks of the diffusion critic on them."""
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_vdrl.known_q import MDPS, BimodalChain, LinearQuadraticMDP, PolicyEvaluation, SelfLoopChain
+
+
+@pytest.mark.parametrize("name", list(MDPS))
+def test_closed_form_q_satisfies_the_bellman_equation(name):
+    mdp = MDPS[name]()
+    data = mdp.sample(512, torch.Generator().manual_seed(0))
+    next_td = data["next"].clone()
+    next_action = mdp.policy()(next_td)["action"]
+    alive = (~data["next", "terminated"]).squeeze(-1)
+    reward = data["next", "reward"]
+    if name == "bimodal_chain":  # a reward holds one toss of the coin: check the atoms of the return
+        atoms = mdp.return_atoms(data["observation"], data["action"])
+        next_atoms = mdp.return_atoms(data["next", "observation"], next_action)
+        assert (atoms[~alive] - reward[~alive]).abs().min(-1).values.max() < 1e-5  # the last reward is an atom
+        torch.testing.assert_close(atoms[alive], reward[alive] + mdp.gamma * next_atoms[alive])
+    else:  # Q(s, a) = r + gamma E_{a' ~ pi} Q(s', a'): the expectation by Monte Carlo for a stochastic policy
+        draws = 4000 if mdp.policy_std > 0 else 1
+        next_obs = data["next", "observation"].expand(draws, *data["next", "observation"].shape)
+        next_actions = mdp.policy()(TensorDict(observation=next_obs, batch_size=next_obs.shape[:-1]))["action"]
+        next_q = mdp.q(next_obs.reshape(-1, next_obs.shape[-1]), next_actions.reshape(-1, mdp.action_dim))
+        q = mdp.q(data["observation"], data["action"])
+        target = reward.squeeze(-1) + mdp.gamma * alive * next_q.view(draws, -1).mean(0)
+        torch.testing.assert_close(q, target, rtol=1e-5, atol=2e-2 if draws > 1 else 1e-4)
+
+
+@pytest.mark.parametrize("name", list(MDPS))
+def test_action_gradient_is_the_derivative_of_q(name):
+    mdp = MDPS[name]()
+    observation, action = mdp.grid()
+    action = action.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(mdp.q(observation, action).sum(), action)
+    torch.testing.assert_close(mdp.dq_da(observation, action.detach()), grad, rtol=1e-4, atol=1e-4)
+
+
+def test_self_loop_value_is_one_over_one_minus_gamma():
+    mdp = SelfLoopChain(num_states=5, gamma=0.9)
+    loop = torch.ones(1, 1)
+    assert mdp.q(loop, torch.zeros(1, 1)).item() == pytest.approx(1 + 0.9 * 10.0)
+    lq = LinearQuadraticMDP()
+    assert lq.q(torch.tensor([[0.0, 0.0, 1.0]]), torch.zeros(1, 1)).item() == 0.0  # the origin costs nothing
+
+
+PREVIOUS = {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}}  # before issue #10
+
+
+@pytest.mark.parametrize(
+    "mdp, previous_below",
+    [(SelfLoopChain(num_states=5, gamma=0.9), -0.10), (LinearQuadraticMDP(horizon=5, gamma=0.9), -0.25)],
+    ids=["self_loop_chain", "linear_quadratic"],
+)
+def test_sampled_mean_estimates_the_value_it_is_trained_on(mdp, previous_below):
+    """400 critic-only updates on identical batches: the default critic's mean is within 7% of the true Q on
+    the grid (the regression critic: within ~2-7% here); without the location head and with independent draws
+    (the code before issue #10) the estimates still sit 10-40% below."""
+    run = PolicyEvaluation(mdp, {"default": {}, "previous": PREVIOUS}, num_cells=(64, 64), lr=1e-3, tau=0.1,
+                           batch_size=128, seed=0)
+    final = run.run(400, 400)[-1]
+    assert abs(final["default"]["relative_bias"]) < 0.07
+    assert final["previous"]["relative_bias"] < previous_below

@@ -1,0 +1,502 @@
+"""MDPs whose Q^pi is known in closed form, and critic-only training on them (policy evaluation).
+
+A return curve does not tell whether a critic estimates the value it is trained on (see the DESIGN notes:
+a critic stuck at 1% of the true returns still ranked actions well enough to balance a pole). These MDPs do:
+each gives off-policy transitions (states and actions drawn uniformly), a fixed policy pi whose value is
+evaluated, and Q^pi(s, a), dQ^pi/da and, for the stochastic one, the whole return distribution, exactly.
+
+- :class:`LinearQuadraticMDP`: x' = A x + B a, r = -(|x|^2 + rho a^2), a linear policy, a finite horizon
+  H with the steps to go in the observation (so episodes terminate and there is no self-loop: the MDP a
+  regression critic gets within 2% of). Q from the backward Riccati recursion.
+- :class:`SelfLoopChain`: n states on a line, each steps to the next, the last loops on itself with
+  reward 1: the worst case for compounding, V = 1 / (1 - gamma) = 100 at the loop. Under a Gaussian
+  policy (``self_loop_chain_noisy_policy``) the return has a spread, as under any stochastic actor.
+- :class:`BimodalChain`: H steps, the last pays a fair coin of +-c on top of a deterministic reward and
+  terminates; the return given (s, a) is a two-point distribution, known, with both points reached only
+  through the bootstrap.
+
+:class:`PolicyEvaluation` trains :class:`~torchrl_vdrl.VDRLLoss` critics (through ``value_loss``, the real
+eq. 10-11 path, with its ``SoftUpdate`` targets and return normaliser) and a clipped-double-Q regression
+critic (TorchRL's ``TD3Loss`` with an L2 loss and no target smoothing) on identical batches, and measures
+the figures ``benchmarks/policy_evaluation.py`` prints.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
+
+from .activations import Mish
+from .critic import DiffusionCritic
+from .denoiser import DenoisingMLP
+from .ensemble import ensemble_sample
+from .loss import VDRLLoss
+from .normalization import ReturnNormalizer
+from .schedule import NoiseSchedule
+
+
+class _LinearPolicy(nn.Module):
+    """a = obs @ weight + std * N(0, 1): a fixed policy, its weights buffers so that no optimiser or updater
+    moves them. With ``std > 0`` every call draws a new action, as a stochastic actor does in a target."""
+
+    def __init__(self, weight: torch.Tensor, std: float = 0.0) -> None:
+        super().__init__()
+        self.register_buffer("weight", weight)
+        self.std = std
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        mean = observation @ self.weight
+        return mean + self.std * torch.randn_like(mean) if self.std > 0 else mean
+
+
+class KnownQMDP:
+    """The interface of the MDPs below. ``observation_dim``, ``action_dim``, ``gamma`` are attributes."""
+
+    observation_dim: int
+    action_dim: int
+    gamma: float
+    policy_std: float = 0.0
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDict:
+        """Off-policy transitions: observation and action uniform, then the MDP's step."""
+        raise NotImplementedError
+
+    def policy(self) -> TensorDictModule:
+        """The evaluated policy ``observation -> action``: linear, plus Gaussian noise of std ``policy_std``."""
+        return TensorDictModule(_LinearPolicy(self.policy_weight(), self.policy_std), ["observation"], ["action"])
+
+    def policy_weight(self) -> torch.Tensor:
+        raise NotImplementedError
+
+    def grid(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The (observation, action) points the estimates are scored on."""
+        raise NotImplementedError
+
+    def q(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q^pi(s, a), shape ``[*batch]`` (the mean return for the stochastic MDP)."""
+        raise NotImplementedError
+
+    def dq_da(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """dQ^pi / da, shape ``[*batch, action_dim]``."""
+        raise NotImplementedError
+
+    def bootstraps(self, observation: torch.Tensor) -> torch.Tensor:
+        """``[*batch]`` bool: the states whose return is reached through at least one bootstrap."""
+        return torch.ones(observation.shape[:-1], dtype=torch.bool)
+
+    def return_atoms(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
+        """The return distribution's support points ``[*batch, n]`` (equal weights), or ``None`` when the return
+        is deterministic."""
+        return None
+
+
+def _transitions(observation, action, next_observation, reward, terminated) -> TensorDict:
+    n = observation.shape[0]
+    return TensorDict(
+        {
+            "observation": observation,
+            "action": action,
+            "next": {"observation": next_observation, "reward": reward.unsqueeze(-1),
+                     "terminated": terminated.unsqueeze(-1), "done": terminated.unsqueeze(-1).clone()},
+        },
+        [n],
+    )
+
+
+class LinearQuadraticMDP(KnownQMDP):
+    """x' = A x + B a, r = -(|x|^2 + rho a^2), policy a = -K x + sigma N(0, 1), horizon ``horizon`` steps.
+
+    Observation ``[x_1, x_2, k / H]`` with k the steps to go (1..H); the step with k = 1 terminates.
+    V_k(x) = -x' P_k x - c_k with P_0 = 0, c_0 = 0, P_k = I + rho K'K + gamma (A - BK)' P_{k-1} (A - BK),
+    c_k = rho sigma^2 + gamma (sigma^2 B' P_{k-1} B + c_{k-1}), and
+    Q_k(x, a) = -(|x|^2 + rho a^2) - gamma [(Ax + Ba)' P_{k-1} (Ax + Ba) + c_{k-1}]. States are uniform in
+    [-1, 1]^2, actions in [-1, 1], k uniform in 1..H.
+    """
+
+    observation_dim, action_dim = 3, 1
+
+    def __init__(self, horizon: int = 20, gamma: float = 0.99, rho: float = 0.5, policy_std: float = 0.0) -> None:
+        self.horizon, self.gamma, self.rho, self.policy_std = horizon, gamma, rho, policy_std
+        self.A = torch.tensor([[0.99, 0.1], [-0.1, 0.97]], dtype=torch.float64)
+        self.B = torch.tensor([[0.0], [0.1]], dtype=torch.float64)
+        self.K = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
+        closed = self.A - self.B @ self.K
+        cost = torch.eye(2, dtype=torch.float64) + rho * self.K.T @ self.K
+        P, c = [torch.zeros(2, 2, dtype=torch.float64)], [0.0]
+        for _ in range(horizon):
+            c.append(rho * policy_std**2 + gamma * (policy_std**2 * (self.B.T @ P[-1] @ self.B).item() + c[-1]))
+            P.append(cost + gamma * closed.T @ P[-1] @ closed)
+        self.P = torch.stack(P)  # [H + 1, 2, 2]: P[k] for k steps to go
+        self.c = torch.tensor(c, dtype=torch.float64)
+
+    def policy_weight(self) -> torch.Tensor:
+        return torch.cat([-self.K.T, torch.zeros(1, 1, dtype=torch.float64)]).float()  # ignores k / H
+
+    def _split(self, observation):
+        x = observation[..., :2].double()
+        k = (observation[..., 2].double() * self.horizon).round().long().clamp(1, self.horizon)
+        return x, k
+
+    def sample(self, batch_size, generator=None):
+        x = torch.rand(batch_size, 2, generator=generator, dtype=torch.float64) * 2 - 1
+        k = torch.randint(1, self.horizon + 1, (batch_size,), generator=generator)
+        a = torch.rand(batch_size, 1, generator=generator, dtype=torch.float64) * 2 - 1
+        x_next = x @ self.A.T + a @ self.B.T
+        reward = -(x.square().sum(-1) + self.rho * a.square().sum(-1))
+        obs = torch.cat([x, (k / self.horizon).unsqueeze(-1).double()], -1)
+        next_obs = torch.cat([x_next, ((k - 1) / self.horizon).unsqueeze(-1).double()], -1)
+        return _transitions(obs.float(), a.float(), next_obs.float(), reward.float(), k == 1)
+
+    def grid(self):
+        g = torch.linspace(-0.8, 0.8, 5)
+        k = torch.arange(1, self.horizon + 1) / self.horizon
+        x1, x2, kk, a = torch.meshgrid(g, g, k, g, indexing="ij")
+        return torch.stack([x1, x2, kk], -1).reshape(-1, 3), a.reshape(-1, 1)
+
+    def q(self, observation, action):
+        x, k = self._split(observation)
+        a = action.double()
+        x_next = x @ self.A.T + a @ self.B.T
+        future = torch.einsum("bi,bij,bj->b", x_next, self.P[k - 1], x_next) + self.c[k - 1]
+        return (-(x.square().sum(-1) + self.rho * a.square().sum(-1)) - self.gamma * future).float()
+
+    def dq_da(self, observation, action):
+        x, k = self._split(observation)
+        a = action.double()
+        x_next = x @ self.A.T + a @ self.B.T
+        grad_next = 2 * torch.einsum("bij,bj->bi", self.P[k - 1], x_next)  # d (x'Px) / dx'
+        return (-2 * self.rho * a - self.gamma * grad_next @ self.B).float()
+
+
+class SelfLoopChain(KnownQMDP):
+    """States 0..n-1 at positions i / (n - 1); every state steps to the next, the last loops on itself.
+
+    r(i, a) = (i + 1) / n - a^2 / 2 and the policy a ~ N(0, sigma^2) (sigma = 0: a = 0), so
+    V(n - 1) = (1 - sigma^2 / 2) / (1 - gamma) and V(i) = (i + 1) / n - sigma^2 / 2 + gamma V(i + 1).
+    Never terminates. Actions uniform in [-1, 1]. With sigma > 0 the return has a spread (the future
+    actions' costs) although transitions and rewards are deterministic, as under any stochastic actor.
+    """
+
+    observation_dim, action_dim = 1, 1
+
+    def __init__(self, num_states: int = 10, gamma: float = 0.99, policy_std: float = 0.0) -> None:
+        self.n, self.gamma, self.policy_std = num_states, gamma, policy_std
+        cost = policy_std**2 / 2
+        values = [(1.0 - cost) / (1 - gamma)]
+        for i in range(num_states - 2, -1, -1):
+            values.append((i + 1) / num_states - cost + gamma * values[-1])
+        self.values = torch.tensor(values[::-1], dtype=torch.float64)  # V(i)
+
+    def policy_weight(self):
+        return torch.zeros(1, 1)
+
+    def _index(self, observation):
+        return (observation[..., 0].double() * (self.n - 1)).round().long().clamp(0, self.n - 1)
+
+    def sample(self, batch_size, generator=None):
+        i = torch.randint(0, self.n, (batch_size,), generator=generator)
+        a = torch.rand(batch_size, 1, generator=generator) * 2 - 1
+        i_next = (i + 1).clamp_max(self.n - 1)
+        reward = (i + 1) / self.n - 0.5 * a.square().sum(-1)
+        pos = lambda j: (j / (self.n - 1)).unsqueeze(-1).float()
+        return _transitions(pos(i), a, pos(i_next), reward.float(), torch.zeros(batch_size, dtype=torch.bool))
+
+    def grid(self):
+        i, a = torch.meshgrid(torch.arange(self.n).float(), torch.linspace(-0.9, 0.9, 7), indexing="ij")
+        return (i / (self.n - 1)).reshape(-1, 1).float(), a.reshape(-1, 1)
+
+    def q(self, observation, action):
+        i = self._index(observation)
+        next_value = self.values[(i + 1).clamp_max(self.n - 1)]
+        return ((i + 1) / self.n - 0.5 * action.double().square().sum(-1) + self.gamma * next_value).float()
+
+    def dq_da(self, observation, action):
+        return -action
+
+
+class BimodalChain(KnownQMDP):
+    """H steps with a context u in [-1, 1] that stays fixed; the last step pays m + u + c * coin and terminates.
+
+    Observation ``[k / H, u]``, k the steps to go. r = -a^2 / 2 on every step, plus, when k = 1,
+    m + u + c * coin with a fair coin in {-1, +1}. The policy a = 0 gives the return from (k, u, a):
+    -a^2 / 2 + gamma^(k-1) (m + u +- c), two equally likely points 2 c gamma^(k-1) apart; for k > 1 they are
+    reached only through the bootstrap, so a critic has them right only if its targets keep both modes.
+    """
+
+    observation_dim, action_dim = 2, 1
+
+    def __init__(self, horizon: int = 3, gap: float = 2.0, offset: float = 4.0, gamma: float = 0.99) -> None:
+        self.horizon, self.c, self.m, self.gamma = horizon, gap, offset, gamma
+
+    def policy_weight(self):
+        return torch.zeros(2, 1)
+
+    def _split(self, observation):
+        k = (observation[..., 0].double() * self.horizon).round().long().clamp(1, self.horizon)
+        return k, observation[..., 1].double()
+
+    def sample(self, batch_size, generator=None):
+        k = torch.randint(1, self.horizon + 1, (batch_size,), generator=generator)
+        u = torch.rand(batch_size, generator=generator) * 2 - 1
+        a = torch.rand(batch_size, 1, generator=generator) * 2 - 1
+        coin = torch.randint(0, 2, (batch_size,), generator=generator) * 2 - 1
+        last = k == 1
+        reward = -0.5 * a.square().sum(-1) + last * (self.m + u + self.c * coin)
+        obs = torch.stack([k / self.horizon, u], -1).float()
+        next_obs = torch.stack([(k - 1) / self.horizon, u], -1).float()
+        return _transitions(obs, a, next_obs, reward.float(), last)
+
+    def grid(self):
+        k, u, a = torch.meshgrid(
+            torch.arange(1, self.horizon + 1) / self.horizon, torch.linspace(-0.8, 0.8, 5),
+            torch.linspace(-0.8, 0.8, 5), indexing="ij",
+        )
+        return torch.stack([k, u], -1).reshape(-1, 2).float(), a.reshape(-1, 1).float()
+
+    def bootstraps(self, observation):
+        return self._split(observation)[0] > 1
+
+    def return_atoms(self, observation, action):
+        k, u = self._split(observation)
+        base = -0.5 * action.double().square().sum(-1) + self.gamma ** (k - 1) * (self.m + u)
+        spread = self.c * self.gamma ** (k - 1)
+        return torch.stack([base - spread, base + spread], -1).float()
+
+    def q(self, observation, action):
+        return self.return_atoms(observation, action).mean(-1)
+
+    def dq_da(self, observation, action):
+        return -action
+
+
+MDPS: dict[str, Callable[[], KnownQMDP]] = {
+    "linear_quadratic": LinearQuadraticMDP,
+    "self_loop_chain": SelfLoopChain,
+    "self_loop_chain_noisy_policy": partial(SelfLoopChain, policy_std=0.5),
+    "bimodal_chain": BimodalChain,
+}
+
+
+# ------------------------------------------------------------------------------------- critic-only training
+def make_diffusion_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256), *, denoiser: dict | None = None,
+                        critic: dict | None = None, loss: dict | None = None) -> VDRLLoss:
+    """A :class:`VDRLLoss` evaluating ``mdp.policy()`` without entropy term (the policy is fixed):
+    ``denoiser`` holds :class:`DenoisingMLP` keywords, ``critic`` :class:`DiffusionCritic` keywords (plus
+    ``schedule``, ``steps`` and ``normalizer``, the :class:`ReturnNormalizer` keywords) and ``loss``
+    :class:`VDRLLoss` keywords."""
+    critic = dict(critic or {})
+    schedule = NoiseSchedule(critic.pop("steps", 10), critic.pop("schedule", "cosine"))
+    normalizer = ReturnNormalizer(**critic.pop("normalizer", {}))
+    net = DiffusionCritic(DenoisingMLP(mdp.observation_dim, mdp.action_dim, tuple(num_cells), **(denoiser or {})),
+                          schedule, normalizer=normalizer, **critic)
+    return VDRLLoss(mdp.policy(), net, entropy=False, gamma=mdp.gamma, check_finite=False, **(loss or {}))
+
+
+def make_regression_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256)) -> TD3Loss:
+    """The regression baseline: twin Q MLPs (same cells, Mish) with clipped double-Q targets and an L2 loss,
+    TorchRL's ``TD3Loss`` with no target-policy smoothing (a stochastic evaluated policy draws its own noise)."""
+    qnet = ValueOperator(
+        MLP(in_features=mdp.observation_dim + mdp.action_dim, out_features=1, num_cells=list(num_cells), activation_class=Mish),
+        in_keys=["observation", "action"],
+    )
+    loss = TD3Loss(mdp.policy(), qnet, bounds=(-100.0, 100.0), policy_noise=0.0, noise_clip=0.0, loss_function="l2")
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=mdp.gamma)
+    return loss
+
+
+def _twin_q(loss: TD3Loss, params: TensorDictBase, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``[N, *batch]``: every Q network of a TorchRL twin-Q loss at (s, a)."""
+    net = loss.qvalue_network
+
+    def member(member_params):
+        with member_params.to_module(net, preserve_module_state=False):
+            return net.module(torch.cat([observation, action], -1)).squeeze(-1)
+
+    return torch.vmap(member)(params)
+
+
+def _relative_gradient_error(q: Callable, mdp: KnownQMDP, observation: torch.Tensor, action: torch.Tensor) -> float:
+    """mean |dQ_est/da - dQ/da| / mean |dQ/da| on (at most 512 evenly spaced points of) the grid."""
+    stride = max(1, observation.shape[0] // 512)
+    observation, action = observation[::stride], action[::stride].clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(q(observation, action).sum(), action)
+    true = mdp.dq_da(observation, action.detach())
+    return ((grad - true).abs().mean() / true.abs().mean()).item()
+
+
+@dataclass
+class _Trained:
+    loss: nn.Module
+    optimizer: torch.optim.Optimizer
+    updater: SoftUpdate
+
+    def step(self, batch: TensorDict) -> None:
+        value, _ = self.loss.value_loss(batch.clone())
+        self.optimizer.zero_grad(set_to_none=True)
+        value.backward()
+        self.optimizer.step()
+        self.updater.step()
+
+
+def _trained(loss: nn.Module, params: TensorDictBase, lr: float, tau: float) -> _Trained:
+    optimizer = torch.optim.Adam([p for p in params.values(True, True) if p.requires_grad], lr=lr)
+    updater = loss.make_target_updater(tau) if isinstance(loss, VDRLLoss) else SoftUpdate(loss, tau=tau)
+    return _Trained(loss, optimizer, updater)
+
+
+class PolicyEvaluation:
+    """Critic-only training on a known-Q MDP: VDRL critics (one per variant) and the regression twin critic,
+    every one on the same batches, and the figures that tell whether each estimates the value it is trained on.
+
+    Args:
+        mdp: the :class:`KnownQMDP`.
+        variants: name -> ``{"denoiser": {...}, "critic": {...}, "loss": {...}}`` keywords of
+            :func:`make_diffusion_loss`; ``{}`` is VDRL with the library's defaults.
+
+    Keyword Args:
+        num_cells: hidden widths of every critic (the paper's 2x256).
+        lr, tau, batch_size: Adam's learning rate, the Polyak rate of every target, transitions per update.
+        seed: seeds the networks and the stream of batches (identical for all critics).
+        num_samples: return samples per critic behind every diffusion estimate.
+
+    Examples:
+        >>> run = PolicyEvaluation(SelfLoopChain(num_states=4), {"vdrl": {}}, num_cells=(16, 16), batch_size=32)
+        >>> run.step()
+        >>> figures = run.measure()
+        >>> figures["step"], sorted(figures)
+        (1, ['regression', 'step', 'vdrl'])
+        >>> sorted(figures["vdrl"])
+        ['bias', 'grad_error', 'mae', 'pessimism', 'relative_bias', 'residual', 'spread']
+    """
+
+    def __init__(
+        self,
+        mdp: KnownQMDP,
+        variants: dict[str, dict],
+        *,
+        num_cells: Sequence[int] = (256, 256),
+        lr: float = 3e-4,
+        tau: float = 0.005,
+        batch_size: int = 256,
+        seed: int = 0,
+        num_samples: int = 16,
+    ) -> None:
+        if "regression" in variants:
+            raise ValueError("'regression' names the regression baseline; give the VDRL variants other names.")
+        self.mdp, self.batch_size, self.num_samples = mdp, batch_size, num_samples
+        torch.manual_seed(seed)
+        self.diffusion = {}
+        for name, spec in variants.items():
+            loss = make_diffusion_loss(mdp, num_cells, **spec)
+            self.diffusion[name] = _trained(loss, loss.value_network_params, lr, tau)
+        regression = make_regression_loss(mdp, num_cells)
+        self.regression = _trained(regression, regression.qvalue_network_params, lr, tau)
+        self.batches = torch.Generator().manual_seed(seed + 1)
+        self.probe = mdp.sample(256, torch.Generator().manual_seed(seed + 2))
+        self.grid = mdp.grid()
+        self.true_q = mdp.q(*self.grid)
+        self.updates = 0
+
+    def step(self) -> None:
+        """One gradient step of every critic on one batch."""
+        batch = self.mdp.sample(self.batch_size, self.batches)
+        for trained in (*self.diffusion.values(), self.regression):
+            trained.step(batch)
+        self.updates += 1
+
+    def run(self, updates: int, every: int, callback: Callable[[dict], None] | None = None) -> list[dict]:
+        """``updates`` steps, measuring every ``every`` (and at the end); returns the measurements."""
+        history = []
+        for _ in range(updates):
+            self.step()
+            if self.updates % every == 0 or self.updates == updates:
+                history.append(self.measure())
+                if callback is not None:
+                    callback(history[-1])
+        return history
+
+    def measure(self) -> dict[str, dict[str, float]]:
+        """Per critic: ``bias`` and ``mae`` of Q_est - Q on the grid, ``relative_bias`` (bias / mean |Q|),
+        ``grad_error`` (relative error of dQ_est/da), ``pessimism`` (E[min_i] - E[mean_i] of the target
+        critics' values at the probe's next states). Diffusion critics add ``spread`` (std of the samples at
+        a grid point, averaged), ``residual`` (E[Z(s, a)] - E[y(s, a)] on the probe batch: how far the
+        sampled mean sits from the mean of its own targets, per backup) and, where the return is random,
+        ``mode_low``, ``mode_high``, ``between`` (the mass within a quarter gap of each atom, and elsewhere)
+        and ``w1`` (Wasserstein-1 distance to the true distribution), on the states that bootstrap."""
+        observation, action = self.grid
+        scale = self.true_q.abs().mean().item()
+        out = {}
+        for name, trained in self.diffusion.items():
+            out[name] = self._measure_diffusion(trained.loss, observation, action, scale)
+        out["regression"] = self._measure_regression(self.regression.loss, observation, action, scale)
+        out["step"] = self.updates
+        return out
+
+    def _errors(self, estimate: torch.Tensor, scale: float) -> dict[str, float]:
+        error = estimate - self.true_q
+        return {"bias": error.mean().item(), "mae": error.abs().mean().item(), "relative_bias": error.mean().item() / scale}
+
+    def _next(self) -> tuple[torch.Tensor, torch.Tensor]:
+        next_td = self.probe.get("next").clone()
+        return next_td.get("observation"), self.mdp.policy()(next_td).get("action")
+
+    def _measure_regression(self, loss: TD3Loss, observation, action, scale) -> dict[str, float]:
+        with torch.no_grad():
+            estimate = _twin_q(loss, loss.qvalue_network_params, observation, action).min(0).values
+            next_q = _twin_q(loss, loss.target_qvalue_network_params, *self._next())
+        params = loss.qvalue_network_params.detach()
+        return {
+            **self._errors(estimate, scale),
+            "grad_error": _relative_gradient_error(lambda o, a: _twin_q(loss, params, o, a).min(0).values, self.mdp, observation, action),
+            "pessimism": (next_q.min(0).values - next_q.mean(0)).mean().item(),
+        }
+
+    def _measure_diffusion(self, loss: VDRLLoss, observation, action, scale) -> dict[str, float]:
+        k = self.num_samples
+        params = loss.value_network_params.detach()
+        with torch.no_grad():
+            samples = ensemble_sample(loss.critic, params, observation, action, k, coupling=loss.coupling)[..., 0]  # [N, K, B]
+            estimate = samples.mean(1).min(0).values
+            probe_z = ensemble_sample(loss.critic, params, self.probe["observation"], self.probe["action"], k).mean((0, 1))
+            targets = []
+            for _ in range(k):
+                td = self.probe.select(*loss.sample_selection.in_keys, strict=False).clone()
+                loss.sample_selection(td, value_params=loss.target_value_network_params,
+                                      actor_params=loss.target_actor_network_params)
+                targets.append(td.get(loss.tensor_keys.value_target)[..., 0])
+            next_z = ensemble_sample(loss.critic, loss.target_value_network_params, *self._next(), k, target=True,
+                                     coupling=loss.coupling)[..., 0]
+        out = {
+            **self._errors(estimate, scale),
+            "grad_error": _relative_gradient_error(
+                lambda o, a: ensemble_sample(loss.critic, params, o, a, k, coupling=loss.coupling).mean(1).min(0).values[..., 0],
+                self.mdp, observation, action),
+            "pessimism": (next_z.min(0).values - next_z.mean(0)).mean().item(),
+            "spread": samples.std(1).mean().item(),
+            "residual": (probe_z[..., 0] - torch.stack(targets).mean(0)).mean().item(),
+        }
+        atoms = self.mdp.return_atoms(observation, action)
+        if atoms is not None:
+            out.update(_shape(samples[0], atoms, self.mdp.bootstraps(observation)))
+        return out
+
+
+def _shape(samples: torch.Tensor, atoms: torch.Tensor, keep: torch.Tensor) -> dict[str, float]:
+    """Mass near each of two equally likely atoms, mass elsewhere, and W1, for samples ``[K, B]``, atoms ``[B, 2]``."""
+    samples, atoms = samples[:, keep], atoms[keep]
+    gap = atoms[:, 1] - atoms[:, 0]
+    low = ((samples - atoms[:, 0]).abs() < gap / 4).float().mean(0)
+    high = ((samples - atoms[:, 1]).abs() < gap / 4).float().mean(0)
+    k = samples.shape[0]
+    quantile_levels = (torch.arange(k) + 0.5) / k
+    true_quantiles = torch.where(quantile_levels.unsqueeze(-1) < 0.5, atoms[:, 0], atoms[:, 1])  # [K, B]
+    w1 = (samples.sort(0).values - true_quantiles).abs().mean()
+    return {"mode_low": low.mean().item(), "mode_high": high.mean().item(), "between": (1 - low - high).mean().item(),
+            "w1": w1.item()}
