@@ -6,6 +6,7 @@ checkpoints and the guards around them. Config: ``conf/config.yaml`` (README lis
 """
 from __future__ import annotations
 
+import os
 import random
 import signal
 import sys
@@ -26,9 +27,17 @@ from torchrl.record.loggers.tensorboard import TensorboardLogger
 from tqdm import tqdm
 
 import torchrl_vdrl
-from torchrl_vdrl.checkpoint import capture_state, latest_checkpoint, load_checkpoint, restore_state, save_checkpoint
+from torchrl_vdrl.checkpoint import (
+    CheckpointError,
+    capture_state,
+    latest_checkpoint,
+    load_checkpoint,
+    read_state,
+    restore_state,
+    save_checkpoint,
+)
 from torchrl_vdrl.config import ConfigError, validate_config
-from torchrl_vdrl.evaluation import evaluate
+from torchrl_vdrl.evaluation import evaluate, tail_horizon
 from torchrl_vdrl.factories import (
     make_actor,
     make_collector,
@@ -42,8 +51,23 @@ from torchrl_vdrl.factories import (
     resolve_device,
 )
 
+BAR_EVERY = 10  # updates between two moves of the training bar (a 2x256 VDRL update takes ~50-90 ms on a CPU)
 TRAIN_METRICS = {"loss_value": "train/loss_value", "loss_qvalue": "train/loss_value", "loss_actor": "train/loss_actor",
                  "alpha": "train/alpha", "q_estimate": "train/q_estimate"}
+
+
+class _Logger(TensorboardLogger):
+    """TorchRL's TensorBoard logger; a resumed run's writer purges, in TensorBoard's view, what the crashed run
+    logged after its checkpoint (``purge_step``). The report keeps the newest write per step as well."""
+
+    def __init__(self, exp_name: str, log_dir: str, purge_step: int | None = None) -> None:
+        self._purge_step = purge_step
+        super().__init__(exp_name=exp_name, log_dir=log_dir)
+
+    def _create_experiment(self):
+        from torch.utils.tensorboard import SummaryWriter
+
+        return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=self._purge_step)
 
 
 class _StopRequest:
@@ -120,7 +144,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     (run_dir / "version.txt").write_text(f"torchrl-vdrl {torchrl_vdrl.__version__}\n")
-    logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
+    logger = _Logger("tb", str(run_dir), purge_step=frames + 1 if checkpoint is not None else None)
 
     def compiled(update):
         if cfg.compile:
@@ -150,8 +174,14 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
         cfg, make_exploration_policy(cfg, actor, env), total_frames=total_frames - frames,
         init_random_frames=max(0, cfg.collector.init_random_frames - frames), seed=cfg.seed + frames, device=device,
     )
-    progress = tqdm(total=total_frames, initial=frames, unit="frame", dynamic_ncols=True, file=sys.stdout)
+    # Two bars: the random warm-up, then training. The training bar opens with the first update and moves with
+    # the updates (every ``BAR_EVERY``), so its rate and ETA are the training's, not the fast warm-up's.
+    warmup = cfg.collector.init_random_frames
+    bar = {"unit": "frame", "dynamic_ncols": True, "file": sys.stdout}
+    warmup_bar = tqdm(total=warmup, initial=frames, desc="random warm-up", **bar) if frames < warmup else None
+    progress = None
     last_eval = float("nan")
+    warned_no_bias = False
     try:
         with _StopRequest() as stop:
             tick = time.perf_counter()
@@ -164,15 +194,26 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                 finished = data["next", "done"].squeeze(-1)
                 if finished.any():
                     logger.log_scalar("train/episode_return", data["next", "episode_reward"][finished].mean().item(), frames)
-                if frames >= cfg.collector.init_random_frames:
+                if frames < warmup:
+                    warmup_bar.update(data.numel())
+                else:
+                    if progress is None:
+                        if warmup_bar is not None:
+                            warmup_bar.update(warmup - warmup_bar.n)
+                            warmup_bar.close()
+                        progress = tqdm(total=total_frames, initial=frames - data.numel(), desc="training", **bar)
                     num_updates = max(1, int(data.numel() * cfg.optim.utd_ratio))
+                    first_frame = frames - data.numel()
                     outputs = []
                     with timeit("update"):
                         for i in range(num_updates):
                             outputs.append(updates[i % policy_delay == 0](replay_buffer.sample()))
                             if stop.signum is not None:
                                 break  # finish the current update, not the batch
+                            if (i + 1) % BAR_EVERY == 0:  # frames whose updates are done
+                                progress.update(first_frame + (i + 1) * data.numel() // num_updates - progress.n)
                         metrics = torch.stack(outputs).mean()  # one host sync per batch, not per update
+                    update_seconds = timeit.todict()["update"]
                     diverged = _divergence(metrics, loss)
                     if diverged:
                         last = latest_checkpoint(run_dir)
@@ -184,7 +225,8 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                     for key, name in TRAIN_METRICS.items():
                         if key in metrics.keys():
                             logger.log_scalar(name, metrics[key].item(), frames)
-                    logger.log_scalar("time/update_ms", 1000 * timeit.todict()["update"] / len(outputs), frames)
+                    logger.log_scalar("time/update_ms", 1000 * update_seconds / len(outputs), frames)
+                    updates_per_second = len(outputs) / update_seconds
                     timeit.erase()
                 now = time.perf_counter()
                 fps = data.numel() / (now - tick)
@@ -203,17 +245,29 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                     )
                     logger.log_scalar("eval/return_mean", result.return_mean, frames)
                     logger.log_scalar("eval/return_std", result.return_std, frames)
-                    logger.log_scalar("eval/q_bias", result.q_bias, frames)
+                    if result.num_bias_states:
+                        logger.log_scalar("eval/q_bias", result.q_bias, frames)
+                    elif not warned_no_bias:
+                        warned_no_bias = True
+                        tqdm.write(
+                            f"eval/q_bias is not logged at frame {frames}: no evaluation state qualifies (every episode "
+                            f"was truncated within {tail_horizon(cfg.optim.gamma, cfg.eval.tail_tolerance)} steps of its "
+                            "end, see eval.tail_tolerance); it is logged from the first evaluation where one does."
+                        )
                     last_eval = result.return_mean
                     next_eval += eval_interval
                     tick = time.perf_counter()  # evaluation time is not training throughput
                 if frames >= next_checkpoint or frames >= total_frames:
                     checkpoint_now()
                     next_checkpoint += ckpt_interval
-                progress.update(data.numel())
-                progress.set_postfix(fps=f"{fps:.0f}", eval_return=f"{last_eval:.1f}")
+                if progress is not None:
+                    progress.update(frames - progress.n)
+                    progress.set_postfix({"fps": f"{fps:.1f}", "upd/s": f"{updates_per_second:.1f}",
+                                          "eval_return": f"{last_eval:.1f}"})
     finally:
-        progress.close()
+        for open_bar in (warmup_bar, progress):
+            if open_bar is not None:
+                open_bar.close()
         collector.shutdown()
         logger.experiment.close()
         timeit.erase()
@@ -227,7 +281,7 @@ def _resumed_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
     if checkpoint is None:
         raise ConfigError(f"config key resume={cfg.resume!r}: no checkpoint under {run_dir / 'checkpoints'}.")
     saved = OmegaConf.load(run_dir / "config.yaml")
-    written_for = torch.load(checkpoint / "state.pt", weights_only=False, mmap=True)["env"]
+    written_for = read_state(checkpoint)["env"]
     overrides = HydraConfig.get().overrides.task
     if any(o.split("=")[0].lstrip("+~") in ("env", "env.name") for o in overrides) and cfg.env.name != written_for:
         raise ConfigError(
@@ -251,7 +305,12 @@ def main(cfg: DictConfig) -> None:
         validate_config(cfg)
     except ConfigError as error:
         raise SystemExit(f"Bad config: {error}") from None
-    train(cfg, run_dir)
+    except CheckpointError as error:
+        raise SystemExit(f"Cannot resume: {error}") from None
+    try:
+        train(cfg, run_dir)
+    except CheckpointError as error:
+        raise SystemExit(f"Cannot resume: {error}") from None
 
 
 if __name__ == "__main__":

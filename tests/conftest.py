@@ -1,3 +1,5 @@
+from types import SimpleNamespace
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -12,6 +14,17 @@ OBS_DIM, ACT_DIM = 3, 2
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """One TINY run of the recipe (``test_recipe.TINY``), shared by the tests that only read what it wrote."""
+    from .test_recipe import TINY, only_run_dir, run_recipe
+
+    cwd = tmp_path_factory.mktemp("tiny")
+    result = run_recipe(TINY, cwd)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return SimpleNamespace(dir=only_run_dir(cwd / "outputs"), stdout=result.stdout)
 
 
 def make_critic(obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM, width: int = 32, steps: int = 10) -> DiffusionCritic:

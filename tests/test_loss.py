@@ -1,12 +1,16 @@
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.envs.utils import ExplorationType, exploration_type, set_exploration_type
 from torchrl.modules import DiffusionActor
 from torchrl.objectives import SoftUpdate
 
 from torchrl_vdrl import VDRLLoss
+from torchrl_vdrl import loss as loss_module
+from torchrl_vdrl.ensemble import ensemble_sample
 
 from .conftest import ACT_DIM, OBS_DIM, make_batch, make_critic, make_deterministic_actor, make_tanh_actor
 
@@ -254,6 +258,121 @@ def test_short_training_loop_with_each_actor_kind(make_actor):
         updater.step()
     assert (loss.actor_network_params != actor_before).any()
     assert (loss.target_actor_network_params != target_before).any()
-    # the collector's actor shares its weights with the loss
-    td = actor(TensorDict(observation=torch.randn(4, OBS_DIM), batch_size=[4]))
-    assert td["action"].shape == (4, ACT_DIM)
+    # the collector's actor is the module handed to the loss: it acts with the trained weights
+    td = TensorDict(observation=torch.randn(4, OBS_DIM), batch_size=[4])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        live = actor(td.clone())["action"]
+        with actor_before.to_module(actor):
+            untrained = actor(td.clone())["action"]
+        with loss.actor_network_params.to_module(actor):
+            trained = actor(td.clone())["action"]
+    assert live.shape == (4, ACT_DIM)
+    torch.testing.assert_close(live, trained)
+    assert not torch.allclose(live, untrained)
+
+
+# ------------------------------------------------------------------ the equations, term by term, through VDRLLoss
+def _perturbed_loss(**kwargs) -> VDRLLoss:
+    """A VDRLLoss whose online and target critics, online and target actors, and online and target return
+    statistics all differ, with alpha = 0.5: a test can tell which of each the loss uses."""
+    loss = VDRLLoss(make_tanh_actor(), make_critic(), **kwargs)
+    loss.return_normalizer.update_(torch.randn(64, 1) * 3 + 10)
+    loss.return_normalizer.target_loc.sub_(4.0)
+    loss.return_normalizer.target_var.mul_(2.0)
+    with torch.no_grad():
+        for params in (loss.value_network_params, loss.actor_network_params):
+            for p in params.values(True, True):
+                if p.requires_grad:
+                    p.add_(torch.randn_like(p) * 0.3)
+        for params in (loss.target_value_network_params, loss.target_actor_network_params):
+            for p in params.values(True, True):
+                if p.is_floating_point():
+                    p.add_(torch.randn_like(p) * 0.3)  # targets that differ from the online nets and per critic
+        if loss.entropy:
+            loss.log_alpha.fill_(math.log(0.5))
+    return loss
+
+
+def _batch_with_terminals() -> TensorDict:
+    data = make_batch(16)
+    data["next", "terminated"][:4] = True
+    data["next", "done"][:4] = True
+    return data
+
+
+def _next_actions(loss, observation, params, seed):
+    """a' ~ pi(. | s') with the given actor weights, sampled (random mode), with the loss's first draws."""
+    torch.manual_seed(seed)
+    td = TensorDict(observation=observation, batch_size=observation.shape[:1])
+    with set_exploration_type(ExplorationType.RANDOM), params.to_module(loss.actor_network):
+        td = loss.actor_network(td)
+    return td["action"], td.get("action_log_prob", None)
+
+
+def _expected_targets(loss, data, seed):
+    """Eq. 11 per critic, from the *target* actor, critics and statistics: r + gamma (1 - term) (Z_i' - alpha log pi')."""
+    action, log_prob = _next_actions(loss, data["next", "observation"], loss.target_actor_network_params, seed)
+    samples = ensemble_sample(loss.critic, loss.target_value_network_params, data["next", "observation"], action,
+                              target=True, coupling=loss.coupling)[:, 0]  # [N, B, 1]
+    if loss.entropy:
+        samples = samples - loss.log_alpha.exp() * log_prob.unsqueeze(-1)
+    alive = (~data["next", "terminated"]).float()
+    return data["next", "reward"] + 0.99 * alive * samples
+
+
+@pytest.mark.parametrize("entropy", [True, False])
+@pytest.mark.parametrize("selection", ["min", "mean"])
+def test_target_is_eq_11_from_the_target_networks_with_the_soft_term(entropy, selection):
+    loss = _perturbed_loss(entropy=entropy, selection=selection)
+    data = _batch_with_terminals()
+    expected = _expected_targets(loss, data, seed=3)
+    expected = expected.min(0).values if selection == "min" else expected.mean(0)
+    torch.manual_seed(3)
+    _, info = loss.value_loss(data.clone())
+    torch.testing.assert_close(info["target_return"], expected.squeeze(-1), rtol=1e-4, atol=1e-4)
+
+
+def test_independent_selection_trains_each_critic_on_its_own_target(monkeypatch):
+    loss = _perturbed_loss(selection="independent")
+    data = _batch_with_terminals()
+    expected = _expected_targets(loss, data, seed=4)
+    seen = {}
+    real = loss_module.ensemble_denoising_loss
+
+    def spy(critic, params, observation, action, target, per_member_targets=False):
+        seen.update(target=target.clone(), per_member=per_member_targets)
+        return real(critic, params, observation, action, target, per_member_targets=per_member_targets)
+
+    monkeypatch.setattr(loss_module, "ensemble_denoising_loss", spy)
+    torch.manual_seed(4)
+    loss.value_loss(data.clone())
+    assert seen["per_member"] is True and seen["target"].shape == (2, 16, 1)
+    torch.testing.assert_close(seen["target"], expected, rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(seen["target"][0], seen["target"][1])
+
+
+@pytest.mark.parametrize("entropy", [True, False])
+def test_actor_loss_is_eq_13_min_over_critics_of_the_mc_mean_plus_alpha_log_pi(entropy):
+    loss = _perturbed_loss(entropy=entropy, num_samples=3, reduction="none")
+    data = make_batch(16)
+    action, log_prob = _next_actions(loss, data["observation"], loss.actor_network_params, seed=5)
+    samples = ensemble_sample(loss.critic, loss.value_network_params, data["observation"], action, 3,
+                              coupling=loss.coupling)  # [N, K, B, 1]: online critics, online statistics
+    means = samples.mean(1).squeeze(-1)
+    assert not torch.allclose(means[0], means[1])  # the min over critics matters here
+    expected = -means.min(0).values + (loss.log_alpha.exp() * log_prob if entropy else 0)
+    torch.manual_seed(5)
+    actual, info = loss.actor_loss(data.clone())
+    torch.testing.assert_close(actual, expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(info["q_estimate"], means.min(0).values, rtol=1e-4, atol=1e-4)
+
+
+def test_temperature_moves_toward_the_target_entropy():
+    loss = VDRLLoss(make_tanh_actor(), make_critic())  # target entropy -|A| = -2
+    for log_prob, alpha_should in ((5.0, "rise"), (-5.0, "fall")):  # entropy -5 is below the target, 5 above
+        loss.log_alpha.grad = None
+        value = loss.alpha_loss(torch.full((8,), log_prob))
+        torch.testing.assert_close(value, -loss.log_alpha.detach() * (log_prob - ACT_DIM))
+        value.backward()
+        descent = -loss.log_alpha.grad.item()  # the direction a gradient step moves log alpha
+        assert (descent > 0) == (alpha_should == "rise"), (log_prob, descent)

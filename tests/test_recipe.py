@@ -1,4 +1,5 @@
 """Drives the real script, recipes/vdrl.py, through Hydra in subprocesses."""
+import importlib.util
 import math
 import os
 import signal
@@ -7,12 +8,16 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.hydra_config import HydraConfig
+from hydra.errors import MissingConfigException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "vdrl.py"
 TINY = [
-    "env=Pendulum",
+    "env=InvertedPendulum",  # its episodes terminate: the bias metric (VDRL's q_estimate) has states to score
     "collector.total_frames=400",
     "collector.init_random_frames=100",
     "collector.frames_per_batch=100",
@@ -24,6 +29,18 @@ TINY = [
     "replay_buffer.capacity=2000",
     "diffusion.steps=3",
 ]
+
+
+def run_in_process(overrides: list[str]) -> None:
+    """The recipe's ``main`` in this process on the config Hydra composes from ``overrides`` (for the refusals,
+    which stop before anything is built: no interpreter start, no training)."""
+    spec = importlib.util.spec_from_file_location("vdrl_recipe", RECIPE)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides, return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)
+        recipe.main(cfg)
 
 
 def run_recipe(args, cwd, **kwargs):
@@ -48,29 +65,40 @@ def only_run_dir(root: Path) -> Path:
     return dirs[0]
 
 
-def test_smoke_run_writes_curves_config_and_checkpoint(tmp_path):
-    result = run_recipe(TINY, tmp_path)
-    assert result.returncode == 0, result.stderr[-3000:]
-    run_dir = only_run_dir(tmp_path / "outputs")
+def test_smoke_run_writes_curves_config_and_checkpoint(tiny_run):
+    run_dir = tiny_run.dir
+    # progress: a warm-up bar, then a training bar that moves with the updates and shows their rate
+    console = tiny_run.stdout.replace("\r", "\n")
+    assert "random warm-up: 100%" in console
+    training = [line for line in console.splitlines() if line.startswith("training:")]
+    assert "upd/s=" in training[-1] and "fps=" in training[-1]
+    shown = {int(line.split("|")[2].split("/")[0]) for line in training}
+    assert any(frame % 100 for frame in shown), shown  # it moved inside a batch of 100 frames, between updates
     logged = scalars(run_dir)
     for tag in ("eval/return_mean", "eval/return_std", "eval/q_bias", "train/loss_value", "train/loss_actor",
                 "train/alpha", "train/q_estimate", "time/fps", "time/update_ms"):
         assert tag in logged, tag
     assert [step for step, _ in logged["eval/return_mean"]] == [200, 400]
-    assert "Pendulum-v1" in (run_dir / "config.yaml").read_text()
+    assert [step for step, _ in logged["eval/q_bias"]] == [200, 400]
+    assert all(math.isfinite(value) for _, value in logged["eval/q_bias"])
+    assert "InvertedPendulum-v5" in (run_dir / "config.yaml").read_text()
     assert (run_dir / "version.txt").read_text().startswith("torchrl-vdrl")
     assert (run_dir / "checkpoints" / "step_000000000400" / "state.pt").exists()
 
 
 def test_multirun_of_two_seeds_gives_two_run_dirs(tmp_path):
-    result = run_recipe(["-m", "seed=0,1", *TINY, "collector.total_frames=200", "eval.interval=200"], tmp_path)
+    """Also on Pendulum, whose 200-step episodes are all truncated: no state qualifies for the bias metric, so
+    eval/q_bias is not logged (rather than logged as NaN) and the console says so once per run."""
+    result = run_recipe(["-m", "seed=0,1", *TINY, "env=Pendulum", "collector.total_frames=200", "eval.interval=200"],
+                        tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.count("eval/q_bias is not logged at frame 200") == 2
     run_dirs = sorted(p.parent for p in (tmp_path / "multirun").rglob("config.yaml") if p.parent.name != ".hydra")
     assert len(run_dirs) == 2
     seeds = sorted(next(line for line in (d / "config.yaml").read_text().splitlines() if line.startswith("seed:")) for d in run_dirs)
     assert seeds == ["seed: 0", "seed: 1"]
     for run_dir in run_dirs:
-        assert "eval/return_mean" in scalars(run_dir)
+        assert "eval/return_mean" in scalars(run_dir) and "eval/q_bias" not in scalars(run_dir)
 
 
 def test_kill_and_resume_continues_the_curve(tmp_path):
@@ -107,15 +135,14 @@ def test_kill_and_resume_continues_the_curve(tmp_path):
 
 
 def test_resume_without_checkpoint_is_refused(tmp_path):
-    result = run_recipe([*TINY, f"resume={tmp_path / 'nothing'}"], tmp_path)
-    assert result.returncode != 0
-    assert "no checkpoint" in result.stderr
+    with pytest.raises(SystemExit, match="resume=.*nothing.*no checkpoint under"):
+        run_in_process([*TINY, f"resume={tmp_path / 'nothing'}"])
 
 
-def test_unknown_env_lists_the_names(tmp_path):
-    result = run_recipe(["env=Walker3d"], tmp_path)
-    assert result.returncode != 0
-    assert "Walker3d" in result.stderr and "Walker2d" in result.stderr and "Hopper" in result.stderr
+def test_unknown_env_lists_the_names():
+    with pytest.raises(MissingConfigException) as error:
+        run_in_process(["env=Walker3d"])
+    assert "Walker3d" in str(error.value) and "Walker2d" in str(error.value) and "Hopper" in str(error.value)
 
 
 def test_vdrl_learns_inverted_pendulum(tmp_path):

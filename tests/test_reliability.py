@@ -1,18 +1,21 @@
 """Checkpoints, resume, signals, divergence and determinism of the real recipe."""
 import os
+import random
 import signal
 import subprocess
 import sys
 import textwrap
 import time
 
+import numpy as np
+import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
 from torchrl_vdrl.checkpoint import capture_state, latest_checkpoint, load_checkpoint, restore_state, save_checkpoint
 from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss, make_optimizers, make_replay_buffer
 
-from .test_recipe import ROOT, TINY, only_run_dir, run_recipe, scalars
+from .test_recipe import ROOT, TINY, only_run_dir, run_in_process, run_recipe, scalars
 
 CONF = str(ROOT / "conf")
 
@@ -40,21 +43,30 @@ def test_resume_restores_every_tensor_exactly(tmp_path):
         updater.step()
     saved = capture_state(loss, optimizers, 150, cfg.env.name)
     path = save_checkpoint(tmp_path / "run", 150, saved, buffer)
-    expected_rng = torch.get_rng_state()
-    torch.rand(10)  # move the RNG on: restore must bring it back
+    expected_rng = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    torch.rand(10), np.random.rand(10), random.random()  # move the RNGs on: restore must bring them back
 
     torch.manual_seed(123)
     _, fresh, _, fresh_optimizers, fresh_buffer = _objects(cfg, str(tmp_path / "b"))
     frames = restore_state(load_checkpoint(path, fresh_buffer), fresh, fresh_optimizers)
     assert frames == 150
-    assert torch.equal(torch.get_rng_state(), expected_rng)
+    assert torch.equal(torch.get_rng_state(), expected_rng[0])
+    numpy_state = np.random.get_state()
+    assert numpy_state[0] == expected_rng[1][0] and np.array_equal(numpy_state[1], expected_rng[1][1])
+    assert numpy_state[2:] == expected_rng[1][2:] and random.getstate() == expected_rng[2]
     for key, value in loss.state_dict().items():
         assert torch.equal(fresh.state_dict()[key], value), key
     assert any("return_normalizer.count" in k and v.item() == 3 for k, v in fresh.state_dict().items())
     for name, opt in optimizers.items():
-        for a, b in zip(opt.state_dict()["state"].values(), fresh_optimizers[name].state_dict()["state"].values()):
+        saved_state, restored_state = opt.state_dict(), fresh_optimizers[name].state_dict()
+        assert saved_state["state"], name  # the optimisers stepped: an empty state would compare vacuously
+        assert saved_state["param_groups"] == restored_state["param_groups"], name
+        assert saved_state["state"].keys() == restored_state["state"].keys(), name
+        for index, a in saved_state["state"].items():
+            b = restored_state["state"][index]
+            assert a.keys() == b.keys()
             for k in a:
-                assert torch.equal(torch.as_tensor(a[k]), torch.as_tensor(b[k]))
+                assert torch.equal(torch.as_tensor(a[k]), torch.as_tensor(b[k])), (name, index, k)
     assert len(fresh_buffer) == len(buffer) == 150
     stored, restored = buffer[:], fresh_buffer[:]
     for key in stored.keys(True, True):
@@ -65,10 +77,12 @@ def test_sigkill_during_a_checkpoint_write_keeps_the_previous_one(tmp_path):
     child = textwrap.dedent(f"""
         import torch
         from torchrl_vdrl.checkpoint import save_checkpoint
-        save_checkpoint({str(tmp_path)!r}, 1, {{"x": torch.ones(3)}})
+        def state(x):
+            return {{"loss": {{"x": x}}, "optimizers": {{}}, "frames": x.numel(), "rng": {{}}, "env": "Pendulum-v1"}}
+        save_checkpoint({str(tmp_path)!r}, 1, state(torch.ones(3)))
         print("first", flush=True)
         while True:  # a large state: the kill lands while it is being written
-            save_checkpoint({str(tmp_path)!r}, 2, {{"x": torch.randn(100_000_000)}})
+            save_checkpoint({str(tmp_path)!r}, 2, state(torch.randn(100_000_000)))
     """)
     process = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
     assert process.stdout.readline().strip() == "first"
@@ -82,7 +96,7 @@ def test_sigkill_during_a_checkpoint_write_keeps_the_previous_one(tmp_path):
     assert latest is not None
     assert latest.name in ("step_000000000001", "step_000000000002")
     state = load_checkpoint(latest)  # whichever is latest is complete
-    assert state["x"].numel() in (3, 100_000_000)
+    assert state["loss"]["x"].numel() == state["frames"] in (3, 100_000_000)
     save_checkpoint(tmp_path, 3, {"x": torch.zeros(1)})  # the next save sweeps the half-written one
     assert not list((tmp_path / "checkpoints").glob("*.tmp"))
 
@@ -116,16 +130,13 @@ def test_nan_in_a_batch_stops_the_run_naming_the_step(tmp_path):
     assert latest_checkpoint(run_dir).name == "step_000000000200"  # the last good one, not overwritten
 
 
-def test_same_seed_gives_the_same_run(tmp_path):
-    logs = []
-    for name in ("a", "b"):
-        (tmp_path / name).mkdir()
-        result = run_recipe(TINY, tmp_path / name)
-        assert result.returncode == 0, result.stderr[-3000:]
-        logs.append(scalars(only_run_dir(tmp_path / name / "outputs")))
+def test_same_seed_gives_the_same_run(tmp_path, tiny_run):
+    result = run_recipe(TINY, tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    logs = [scalars(tiny_run.dir), scalars(only_run_dir(tmp_path / "outputs"))]
     for tag in ("train/loss_value", "train/loss_actor", "train/q_estimate", "eval/return_mean", "eval/q_bias"):
         a, b = (torch.tensor(log[tag], dtype=torch.float64) for log in logs)
-        assert a.shape == b.shape and torch.equal(a.nan_to_num(123.0), b.nan_to_num(123.0)), tag
+        assert a.shape == b.shape and a.numel() and torch.equal(a, b), tag
 
 
 def test_replay_buffer_on_disk_lives_under_the_run_dir_and_resumes(tmp_path):
@@ -138,10 +149,6 @@ def test_replay_buffer_on_disk_lives_under_the_run_dir_and_resumes(tmp_path):
     assert int(latest_checkpoint(run_dir).name[5:]) == 400
 
 
-def test_resume_for_another_env_is_refused(tmp_path):
-    result = run_recipe([*TINY, "collector.total_frames=200"], tmp_path)
-    assert result.returncode == 0, result.stderr[-3000:]
-    run_dir = only_run_dir(tmp_path / "outputs")
-    result = run_recipe([f"resume={run_dir}", "env=InvertedPendulum"], tmp_path)
-    assert result.returncode != 0
-    assert "written for env 'Pendulum-v1'" in result.stderr
+def test_resume_for_another_env_is_refused(tiny_run):
+    with pytest.raises(SystemExit, match="written for env 'InvertedPendulum-v5', not env.name='Pendulum-v1'"):
+        run_in_process([f"resume={tiny_run.dir}", "env=Pendulum"])

@@ -4,7 +4,13 @@ A checkpoint is a directory ``checkpoints/step_<frames>/`` holding ``state.pt`` 
 optimisers, alpha, normaliser, counters, RNG states) and ``buffer/`` (the replay buffer, through
 TorchRL's ``ReplayBuffer.dumps``). It is written under a temporary name and renamed into place, which
 is atomic on one filesystem: a kill while saving leaves the previous checkpoint intact and at worst a
-``.tmp`` directory that the next save removes. The newest ``keep`` checkpoints are kept.
+``.tmp`` directory that the next save removes. The files and the directory are flushed to disk
+(``fsync``) before the rename, so that a power cut cannot leave a renamed but empty checkpoint. The newest
+``keep`` checkpoints are kept.
+
+Loading never runs code from the file: ``state.pt`` holds tensors, numbers, strings and containers only
+(the RNG states are stored as tensors) and is read with ``torch.load(weights_only=True)``. A file that
+needs more (a crafted pickle), or a truncated or foreign one, raises :class:`CheckpointError` naming it.
 """
 from __future__ import annotations
 
@@ -18,6 +24,10 @@ import numpy as np
 import torch
 
 PREFIX = "step_"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be loaded safely; the message names the file and why."""
 
 
 def checkpoint_dir(run_dir: str | os.PathLike) -> Path:
@@ -39,7 +49,15 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
 
 
 def rng_state() -> dict[str, Any]:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """The torch, numpy and python RNG states as tensors and plain numbers (loadable with weights_only)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": {"version": version, "internal": torch.tensor(internal, dtype=torch.int64), "gauss": gauss},
+    }
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -47,8 +65,11 @@ def rng_state() -> dict[str, Any]:
 
 def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    numpy = state["numpy"]
+    np.random.set_state((numpy["kind"], numpy["keys"].numpy().astype(np.uint32), numpy["pos"], numpy["has_gauss"],
+                         numpy["cached_gaussian"]))
+    python = state["python"]
+    random.setstate((python["version"], tuple(python["internal"].tolist()), python["gauss"]))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
 
@@ -87,17 +108,54 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, state: dict[str, Any]
     torch.save(state, tmp / "state.pt")
     if replay_buffer is not None:
         replay_buffer.dumps(tmp / "buffer")
+    _fsync_tree(tmp)
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
+    _fsync(root)
     for old in list_checkpoints(run_dir)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return final
 
 
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(root: Path) -> None:
+    """Flushes every file under ``root``, then the directories, deepest first."""
+    for directory, _, files in sorted(os.walk(root), key=lambda entry: -entry[0].count(os.sep)):
+        for name in files:
+            _fsync(Path(directory) / name)
+        _fsync(Path(directory))
+
+
+def read_state(path: str | os.PathLike) -> dict[str, Any]:
+    """``<checkpoint>/state.pt``, read without running any code from it (``weights_only=True``)."""
+    file = Path(path) / "state.pt"
+    try:
+        state = torch.load(file, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise CheckpointError(f"{file}: no such file; a checkpoint directory holds state.pt.") from None
+    except Exception as error:  # an unpickler refusal, a truncated zip, a foreign format
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise CheckpointError(
+            f"{file} is not a checkpoint this project can load safely (truncated, corrupt, or holding objects "
+            f"other than tensors and plain values): {reason}"
+        ) from None
+    if not isinstance(state, dict) or not {"loss", "optimizers", "frames", "rng", "env"} <= state.keys():
+        raise CheckpointError(f"{file} does not hold a torchrl-vdrl checkpoint (keys {sorted(state) if isinstance(state, dict) else type(state).__name__}).")
+    return state
+
+
 def load_checkpoint(path: str | os.PathLike, replay_buffer=None) -> dict[str, Any]:
+    """The state of checkpoint ``path`` (see :func:`read_state`), and its replay buffer into ``replay_buffer``."""
     path = Path(path)
-    state = torch.load(path / "state.pt", weights_only=False)
+    state = read_state(path)
     if replay_buffer is not None and (path / "buffer").exists():
         replay_buffer.loads(path / "buffer")
     return state

@@ -52,14 +52,21 @@ def _flatten(node: dict, prefix: str = "") -> dict:
 
 
 def load_run(path: Path) -> Run:
+    """A run's config and scalars. A resumed run writes a second event file and logs again the steps between
+    its checkpoint and the crash: at a repeated step only the newest write counts (the resumed run's), so a
+    crash cannot make a result look better, and no evaluation is counted twice."""
     config = _flatten(yaml.safe_load((path / "config.yaml").read_text()))
-    scalars: dict[str, list[tuple[int, float, float]]] = defaultdict(list)
+    newest: dict[str, dict[int, tuple[float, float]]] = defaultdict(dict)  # tag -> step -> (wall_time, value)
     for events in sorted((path / "tb").glob("events.*")):
         accumulator = EventAccumulator(str(events))
         accumulator.Reload()
         for tag in accumulator.Tags()["scalars"]:
-            scalars[tag].extend((e.step, e.value, e.wall_time) for e in accumulator.Scalars(tag))
-    return Run(path, config, {tag: sorted(values) for tag, values in scalars.items()})
+            for e in accumulator.Scalars(tag):
+                if e.step not in newest[tag] or e.wall_time >= newest[tag][e.step][0]:
+                    newest[tag][e.step] = (e.wall_time, e.value)
+    scalars = {tag: [(step, value, wall) for step, (wall, value) in sorted(by_step.items())]
+               for tag, by_step in newest.items()}
+    return Run(path, config, scalars)
 
 
 def find_runs(roots: list[Path]) -> list[Run]:
