@@ -32,7 +32,7 @@ def test_resume_restores_every_tensor_exactly(tmp_path):
         cfg = compose(config_name="config", overrides=TINY)
     torch.manual_seed(0)
     env, loss, updater, optimizers, buffer = _objects(cfg, str(tmp_path / "a"))
-    buffer.extend(env.rollout(150).reshape(-1))
+    buffer.extend(env.rollout(150, break_when_any_done=False).reshape(-1))  # InvertedPendulum resets as it falls
     for _ in range(3):
         out = loss(buffer.sample())
         for opt in optimizers.values():
