@@ -196,3 +196,25 @@ def test_td3_and_tqc_baselines_run_in_the_same_harness(tmp_path):
         assert ("train/alpha" in logged) == (algo == "tqc")  # TD3 has no entropy temperature
         assert not any(math.isnan(value) for _, value in logged["eval/q_bias"])
         assert (tmp_path / algo / "checkpoints" / "step_000000000300" / "state.pt").exists()
+
+
+def test_a_resumed_runs_logger_purges_what_the_crashed_run_logged_after_its_checkpoint(tmp_path):
+    """TensorBoard's own view of a crash-then-resume: the first writer logged steps 100..500 and died; the resumed
+    one (checkpoint at 200) starts with purge_step 201. Read as one run, each step appears once, after 200 with
+    the resumed run's values."""
+    spec = importlib.util.spec_from_file_location("vdrl_recipe_logger", RECIPE)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    crashed = recipe._Logger("tb", str(tmp_path))
+    for step in (100, 200, 300, 400, 500):
+        crashed.log_scalar("eval/return_mean", 1.0, step)
+    crashed.experiment.close()
+    time.sleep(1.1)  # a second event file (its name carries the time in seconds)
+    resumed = recipe._Logger("tb", str(tmp_path), purge_step=201)
+    for step in (300, 400):
+        resumed.log_scalar("eval/return_mean", 2.0, step)
+    resumed.experiment.close()
+    accumulator = EventAccumulator(str(tmp_path / "tb"))
+    accumulator.Reload()
+    logged = [(e.step, e.value) for e in accumulator.Scalars("eval/return_mean")]
+    assert logged == [(100, 1.0), (200, 1.0), (300, 2.0), (400, 2.0)]
