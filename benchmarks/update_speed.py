@@ -41,7 +41,8 @@ def make_actor(obs_dim, act_dim, width, activation, device):
 
 def make_vdrl(args, device):
     actor = make_actor(args.obs_dim, args.act_dim, args.width, nn.GELU, device)
-    critic = DiffusionCritic(DenoisingMLP(args.obs_dim, args.act_dim, (args.width, args.width)), NoiseSchedule(args.steps)).to(device)
+    denoiser = DenoisingMLP(args.obs_dim, args.act_dim, (args.width, args.width), location_head=not args.no_location_head)
+    critic = DiffusionCritic(denoiser, NoiseSchedule(args.steps)).to(device)
     return VDRLLoss(actor, critic, num_samples=args.num_samples, check_finite=False)
 
 
@@ -162,6 +163,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-compile", action="store_true")
+    parser.add_argument("--no-location-head", action="store_true", help="the denoiser without its location m(s, a)")
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     args = parser.parse_args()
     device = torch.device(args.device)
