@@ -197,13 +197,13 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                 if frames < warmup:
                     warmup_bar.update(data.numel())
                 else:
+                    first_frame = frames - data.numel()
                     if progress is None:
                         if warmup_bar is not None:
                             warmup_bar.update(warmup - warmup_bar.n)
                             warmup_bar.close()
-                        progress = tqdm(total=total_frames, initial=frames - data.numel(), desc="training", **bar)
+                        progress = tqdm(total=total_frames, initial=first_frame, desc="training", **bar)
                     num_updates = max(1, int(data.numel() * cfg.optim.utd_ratio))
-                    first_frame = frames - data.numel()
                     outputs = []
                     with timeit("update"):
                         for i in range(num_updates):
@@ -303,13 +303,10 @@ def main(cfg: DictConfig) -> None:
         else:
             cfg, run_dir = _resumed_config(cfg)
         validate_config(cfg)
-    except ConfigError as error:
-        raise SystemExit(f"Bad config: {error}") from None
-    except CheckpointError as error:
-        raise SystemExit(f"Cannot resume: {error}") from None
-    try:
         train(cfg, run_dir)
-    except CheckpointError as error:
+    except ConfigError as error:  # raised by the checks above, before anything is built
+        raise SystemExit(f"Bad config: {error}") from None
+    except CheckpointError as error:  # reading the env it was written for, or restoring it in train
         raise SystemExit(f"Cannot resume: {error}") from None
 
 
