@@ -275,12 +275,14 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
 
 def _resumed_config(cfg: DictConfig) -> tuple[DictConfig, Path]:
     """A resumed run continues with the configuration it was started with, saved in its run directory,
-    with the values given on the command line on top (``collector.total_frames=`` to train longer)."""
+    with the values given on the command line on top (``collector.total_frames=`` to train longer). Keys added
+    to the configuration after the run was written take today's defaults (outside the ``env``/``algo`` groups)."""
     run_dir = Path(cfg.resume)
     checkpoint = latest_checkpoint(run_dir)
     if checkpoint is None:
         raise ConfigError(f"config key resume={cfg.resume!r}: no checkpoint under {run_dir / 'checkpoints'}.")
-    saved = OmegaConf.load(run_dir / "config.yaml")
+    saved = OmegaConf.merge(OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("env", "algo")]),
+                            OmegaConf.load(run_dir / "config.yaml"))
     written_for = read_state(checkpoint)["env"]
     overrides = HydraConfig.get().overrides.task
     if any(o.split("=")[0].lstrip("+~") in ("env", "env.name") for o in overrides) and cfg.env.name != written_for:

@@ -45,6 +45,8 @@ def test_default_config_is_valid_and_fast_to_check():
         ("algo.selection=max", "algo.selection"),
         ("algo.coupling=paired", "algo.coupling"),
         ("diffusion.location_head=maybe", "diffusion.location_head"),
+        ("diffusion.location_regression=-0.5", "diffusion.location_regression"),
+        ("diffusion.location_regression=[1]", "diffusion.location_regression"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         pytest.param("device=cuda", "device", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")),
@@ -70,6 +72,11 @@ def test_bad_baseline_value_names_the_key(algo, override, key):
     validate_config(config(f"algo={algo}"))
     with pytest.raises(ConfigError, match=rf"config key {key}=.*must be"):
         validate_config(config(f"algo={algo}", override))
+
+
+def test_location_regression_without_a_location_head_is_refused():
+    with pytest.raises(ConfigError, match="location_regression=1.0 needs diffusion.location_head=true"):
+        validate_config(config("diffusion.location_regression=1.0", "diffusion.location_head=false"))
 
 
 def test_misspelled_key_is_refused_by_hydra():

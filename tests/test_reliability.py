@@ -1,6 +1,8 @@
 """Checkpoints, resume, signals, divergence and determinism of the real recipe."""
+import importlib.util
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -11,11 +13,13 @@ import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf
 
 from torchrl_vdrl.checkpoint import capture_state, latest_checkpoint, load_checkpoint, restore_state, save_checkpoint
 from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss, make_optimizers, make_replay_buffer
 
-from .test_recipe import ROOT, TINY, only_run_dir, run_in_process, run_recipe, scalars
+from .test_recipe import RECIPE, ROOT, TINY, only_run_dir, run_in_process, run_recipe, scalars
 
 CONF = str(ROOT / "conf")
 
@@ -152,3 +156,24 @@ def test_replay_buffer_on_disk_lives_under_the_run_dir_and_resumes(tmp_path):
 def test_resume_for_another_env_is_refused(tiny_run):
     with pytest.raises(SystemExit, match="written for env 'InvertedPendulum-v5', not env.name='Pendulum-v1'"):
         run_in_process([f"resume={tiny_run.dir}", "env=Pendulum"])
+
+
+def test_a_run_written_before_a_config_key_existed_resumes_with_its_default(tiny_run, tmp_path):
+    """A key added to conf/ after the run was written takes today's default; the saved values, the env's and
+    the algorithm's included, still win."""
+    run_dir = tmp_path / "old_run"
+    shutil.copytree(tiny_run.dir, run_dir)
+    saved = OmegaConf.load(run_dir / "config.yaml")
+    del saved.diffusion["location_regression"]
+    OmegaConf.save(saved, run_dir / "config.yaml")
+    spec = importlib.util.spec_from_file_location("vdrl_recipe", RECIPE)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[f"resume={run_dir}"], return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)
+        resumed, _ = recipe._resumed_config(cfg)
+    assert resumed.diffusion.location_regression == 0.0
+    assert list(resumed.network.critic_cells) == [16, 16] and resumed.diffusion.steps == 3
+    assert resumed.env.name == "InvertedPendulum-v5" and resumed.algo.name == "vdrl"
+

@@ -71,6 +71,12 @@ def validate_config(cfg: Any) -> None:
     _check(cfg, "diffusion.steps", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     _check(cfg, "diffusion.schedule", lambda v: v in SCHEDULE_KINDS, f"one of {SCHEDULE_KINDS}")
     _check(cfg, "diffusion.clip_denoised", lambda v: v is None or (_number(v) and v > 0), "a number > 0 or null")
+    _check(cfg, "diffusion.location_regression", lambda v: _number(v) and v >= 0, "a number >= 0")
+    if cfg.diffusion.location_regression and not cfg.diffusion.location_head:
+        raise ConfigError(
+            f"diffusion.location_regression={cfg.diffusion.location_regression!r} needs diffusion.location_head=true "
+            "(it is a loss on the location head); set it to 0 without one."
+        )
     _check(cfg, "diffusion.normalizer_momentum", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
     _check(cfg, "diffusion.time_embed_dim", lambda v: _integer(v) and v >= 2 and v % 2 == 0, "an even integer >= 2")
     _check(cfg, "algo.num_value_nets", lambda v: _integer(v) and v >= 1, "an integer >= 1")

@@ -54,6 +54,11 @@ class DiffusionCritic(TensorDictModuleBase):
             deviations of the targets). ``None`` disables it.
             Clipping matters most at the first reverse step of the cosine schedule, where
             1 / sqrt(alpha_bar_T) amplifies the noise-prediction error by a factor of about 100.
+        location_regression: weight of an auxiliary squared error ``(y - m(s, a))^2`` on the location head,
+            added to eq. 10 (0 gives eq. 10 alone; needs a denoiser with a location head). Eq. 10 does not
+            identify m: any m is optimal once the residual net compensates, so the term only picks, among
+            the eq. 10 optima, the one whose location is the conditional mean of the (normalised) target.
+            Paper-silent, ours; measured on the known-Q MDPs (see the README).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -76,6 +81,7 @@ class DiffusionCritic(TensorDictModuleBase):
         *,
         normalizer: ReturnNormalizer | None = None,
         clip_denoised: float | None = 5.0,
+        location_regression: float = 0.0,
     ) -> None:
         super().__init__()
         if len(in_keys) != 2:
@@ -84,12 +90,20 @@ class DiffusionCritic(TensorDictModuleBase):
             raise ValueError(f"out_keys must name one return-sample key, got {out_keys!r}.")
         if clip_denoised is not None and not clip_denoised > 0:
             raise ValueError(f"clip_denoised must be > 0 or None, got {clip_denoised!r}.")
+        if not location_regression >= 0:
+            raise ValueError(f"location_regression must be >= 0, got {location_regression!r}.")
+        if location_regression and getattr(denoiser, "location_net", None) is None:
+            raise ValueError(
+                f"location_regression={location_regression!r} needs a denoiser with a location head "
+                "(DenoisingMLP(location_head=True)); use 0 without one."
+            )
         self.in_keys = list(in_keys)
         self.out_keys = list(out_keys)
         self.denoiser = denoiser
         self.schedule = schedule
         self.normalizer = ReturnNormalizer() if normalizer is None else normalizer
         self.clip_denoised = clip_denoised
+        self.location_regression = float(location_regression)
 
     @property
     def num_steps(self) -> int:
@@ -193,7 +207,14 @@ class DiffusionCritic(TensorDictModuleBase):
             noise = torch.randn_like(y)
         x_t = self.schedule.q_sample(y, t.unsqueeze(-1), noise)
         residual = self.denoiser(x_t, t, observation, action)
-        return (self.noise_prediction(x_t, t.unsqueeze(-1), residual) - noise).square().sum(-1)
+        return self.loss_terms((self.noise_prediction(x_t, t.unsqueeze(-1), residual) - noise).square().sum(-1), y)
+
+    def loss_terms(self, denoising: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Eq. 10's per-element term plus, with ``location_regression``, the location's squared error
+        (``u = y - m(s, a)``, the normalised target around the location)."""
+        if not self.location_regression:
+            return denoising
+        return denoising + self.location_regression * u.square().sum(-1)
 
     def noise_prediction(self, x_t: torch.Tensor, t: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         """eps_theta = sqrt(1 - alpha_bar_t) x_t + denoiser output.

@@ -198,5 +198,5 @@ def ensemble_denoising_loss(
     time_features = torch.gather(table, 1, t.reshape(n, -1, 1).expand(-1, -1, table.shape[-1]))
     features = stacked.condition(flat_observation, flat_action) + time_features.unsqueeze(1)
     residual = stacked.denoise(x_t, features)
-    error = (critic.noise_prediction(x_t, flat_t, residual) - flat_noise).square().sum(-1)
+    error = critic.loss_terms((critic.noise_prediction(x_t, flat_t, residual) - flat_noise).square().sum(-1), y)
     return error.view(n, *batch)

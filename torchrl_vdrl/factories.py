@@ -170,6 +170,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
         NoiseSchedule(diffusion.steps, diffusion.schedule),
         normalizer=ReturnNormalizer(momentum=diffusion.normalizer_momentum, enabled=diffusion.normalize_returns),
         clip_denoised=diffusion.clip_denoised,
+        location_regression=diffusion.location_regression,
     )
     return critic.to(device)
 
