@@ -332,6 +332,21 @@ def test_target_is_eq_11_from_the_target_networks_with_the_soft_term(entropy, se
     torch.testing.assert_close(info["target_return"], expected.squeeze(-1), rtol=1e-4, atol=1e-4)
 
 
+def test_n_step_data_is_discounted_by_gamma_to_the_n(tmp_path):
+    """TorchRL's MultiStep writes ``steps_to_next_obs`` (n, or fewer before a terminal state) and sums the n
+    rewards: eq. 11's bootstrap must then be discounted by gamma^n, as TorchRL's TD(0) does with the key."""
+    loss = _perturbed_loss(entropy=False)
+    data = _batch_with_terminals()
+    steps = torch.randint(1, 4, (16, 1))
+    data["steps_to_next_obs"] = steps
+    expected = _expected_targets(loss, data, seed=5).min(0).values  # gamma^1
+    reward = data["next", "reward"]
+    expected = reward + (expected - reward) * 0.99 ** (steps - 1).float()
+    torch.manual_seed(5)
+    _, info = loss.value_loss(data.clone())
+    torch.testing.assert_close(info["target_return"], expected.squeeze(-1), rtol=1e-4, atol=1e-4)
+
+
 def test_independent_selection_trains_each_critic_on_its_own_target(monkeypatch):
     loss = _perturbed_loss(selection="independent")
     data = _batch_with_terminals()

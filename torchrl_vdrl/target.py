@@ -5,7 +5,8 @@
 
 The entropy term is not in the paper; it is DSAC-T's soft target and is present only when the loss
 passes an ``alpha``. Bootstrapping uses ``terminated``, not ``done``: a time-limit truncation still
-bootstraps from s'. The discounting itself is TorchRL's TD(0) value estimator.
+bootstraps from s'. The discounting itself is TorchRL's TD(0) value estimator, which also reads MultiStep's
+``steps_to_next_obs`` (n-step data: gamma^n).
 """
 from __future__ import annotations
 
@@ -94,7 +95,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
         keys = self.value_estimator.tensor_keys
         observation_key = self.value_network.in_keys[0]
         next_keys = {*self.actor_network.in_keys, observation_key, keys.reward, keys.done, keys.terminated}
-        return [("next", key) for key in next_keys]
+        # TorchRL's MultiStep writes steps_to_next_obs (optional: absent for one-step data); TD(0) then
+        # discounts the bootstrap by gamma^n.
+        return [("next", key) for key in next_keys] + [keys.steps_to_next_obs]
 
     def select(self, next_samples: torch.Tensor) -> torch.Tensor:
         """Applies the selection rule to ``[N, *batch, 1]`` samples (eq. 11 for ``"min"``)."""
