@@ -63,12 +63,10 @@ def test_location_regression_adds_the_locations_squared_error_and_trains_only_th
     nothing else, and w = 0 leaves eq. 10 alone."""
     torch.manual_seed(0)
     plain = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(10))
+    torch.nn.init.normal_(plain.denoiser.location_net[-1].weight, std=0.5)  # a location that depends on (s, a)
+    plain.normalizer.update_(torch.tensor([[90.0], [110.0]]))  # loc 100, scale 10
     anchored = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(10), location_regression=0.5)
     anchored.load_state_dict(plain.state_dict())
-    for critic in (plain, anchored):
-        torch.nn.init.normal_(critic.denoiser.location_net[-1].weight, std=0.5)
-        critic.denoiser.location_net[-1].weight.data.copy_(plain.denoiser.location_net[-1].weight)
-        critic.normalizer.update_(torch.tensor([[90.0], [110.0]]))  # loc 100, scale 10
     obs, act = torch.randn(6, 3), torch.randn(6, 2)
     target, t, eps = torch.randn(6, 1) * 10 + 100, torch.randint(0, 10, (6,)), torch.randn(6, 1)
     kwargs = dict(t=t, noise=eps, update_normalizer=False)
