@@ -52,8 +52,8 @@ from torchrl_vdrl.factories import (
 )
 
 BAR_EVERY = 10  # updates between two moves of the training bar (a 2x256 VDRL update takes ~50-90 ms on a CPU)
-TRAIN_METRICS = {"loss_value": "train/loss_value", "loss_qvalue": "train/loss_value", "loss_actor": "train/loss_actor",
-                 "alpha": "train/alpha", "q_estimate": "train/q_estimate"}
+TRAIN_METRICS = {"loss_qvalue": "train/loss_value", "loss_actor": "train/loss_actor",
+                 "alpha": "train/alpha", "entropy": "train/entropy", "q_estimate": "train/q_estimate"}
 
 
 class _Logger(TensorboardLogger):
@@ -127,7 +127,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     random.seed(cfg.seed)
 
     env = make_env(cfg, cfg.seed)
-    eval_env = make_env(cfg, cfg.seed + 10_000)
+    eval_env = make_env(cfg, cfg.seed + 10_000, device)  # on the policy's device: rollouts and Q estimates there
     actor = make_actor(cfg, env, device)
     critic = make_critic(cfg, env, device)
     loss, target_updater = make_loss(cfg, actor, critic)

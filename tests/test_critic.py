@@ -175,13 +175,13 @@ def test_bad_shapes_name_the_problem():
         critic.sample(torch.randn(4, 3), torch.randn(4, 2), num_samples=0)
 
 
-def test_target_statistics_are_the_polyak_average_of_the_online_ones():
-    norm = ReturnNormalizer(momentum=0.5, target_rate=0.1)
+def test_target_statistics_are_set_by_the_first_batch_then_left_to_the_target_updater():
+    norm = ReturnNormalizer(momentum=0.5)
     norm.update_(torch.full((4, 1), 10.0))
     assert norm.target_loc.item() == norm.loc.item() == 10.0  # the first batch sets both
-    old_target = norm.target_loc.clone()
     norm.update_(torch.full((4, 1), 30.0))
-    assert norm.loc.item() == 20.0
-    torch.testing.assert_close(norm.target_loc, old_target + 0.1 * (norm.loc - old_target))
+    assert norm.loc.item() == 20.0 and norm.target_loc.item() == 10.0  # later ones move only the online statistics
+    assert not norm.loc.requires_grad and norm.statistics["loc"].requires_grad  # a target updater's source, read detached
+    assert not list(norm.parameters())  # buffers: no optimiser sees them
     x = torch.randn(5)
     torch.testing.assert_close(norm.denormalize(x, target=True), x * norm.target_scale + norm.target_loc)

@@ -77,10 +77,10 @@ def test_fast_mish_loss_equals_nn_mish_loss():
         loss.load_state_dict(state)
         torch.manual_seed(1)
         out = loss(make_batch(32))
-        total = out["loss_value"] + out["loss_actor"] + out["loss_alpha"]
+        total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
         grads = torch.autograd.grad(total, list(loss.parameters()))
         outputs.append((out, grads))
-    for key in ("loss_value", "loss_actor", "loss_alpha", "q_estimate"):
+    for key in ("loss_qvalue", "loss_actor", "loss_alpha", "q_estimate"):
         torch.testing.assert_close(outputs[0][0][key], outputs[1][0][key], rtol=1e-5, atol=1e-5)
     for a, b in zip(outputs[0][1], outputs[1][1]):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

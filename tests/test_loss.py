@@ -20,7 +20,7 @@ def _warm_critic(loss, steps=3):
     optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), 1e-2)
     for _ in range(steps):
         optimizer.zero_grad()
-        loss(make_batch())["loss_value"].backward()
+        loss(make_batch())["loss_qvalue"].backward()
         optimizer.step()
 
 
@@ -36,14 +36,14 @@ def _zero_grads(loss):
 def test_default_keys_and_set_keys():
     loss = VDRLLoss(make_tanh_actor(), make_critic())
     assert loss.tensor_keys.action == "action" and loss.tensor_keys.reward == "reward"
-    assert loss.tensor_keys.log_prob == "action_log_prob" and loss.tensor_keys.terminated == "terminated"
+    assert loss.tensor_keys.action == "action" and loss.tensor_keys.terminated == "terminated"
     with pytest.raises(ValueError, match="not an accepted tensordict key"):
         loss.set_keys(rewardd="r")
     loss.set_keys(reward="my_reward")
     assert loss.value_estimator.tensor_keys.reward == "my_reward"
     assert ("next", "my_reward") in loss.in_keys and ("next", "reward") not in loss.in_keys
     out = loss(make_batch(reward_key="my_reward"))
-    assert torch.isfinite(out["loss_value"])
+    assert torch.isfinite(out["loss_qvalue"])
     with pytest.raises(KeyError):
         loss(make_batch())  # the default key is no longer read
 
@@ -54,7 +54,7 @@ def test_gradient_isolation_per_loss_term():
     out = loss(make_batch())
 
     _zero_grads(loss)
-    out["loss_value"].backward(retain_graph=True)
+    out["loss_qvalue"].backward(retain_graph=True)
     assert all(g is None for g in _grads(loss.actor_network_params).values())
     assert loss.log_alpha.grad is None
     assert all(g is not None and g.abs().sum() > 0 for g in _grads(loss.value_network_params).values())
@@ -72,7 +72,7 @@ def test_gradient_isolation_per_loss_term():
     assert all(g is None for g in _grads(loss.value_network_params).values())
 
     _zero_grads(loss)
-    (out["loss_value"] + out["loss_actor"] + out["loss_alpha"]).backward()
+    (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
     for name, param in loss.named_parameters():
         assert param.grad is not None and param.grad.abs().sum() > 0, name
     for target in (loss.target_value_network_params, loss.target_actor_network_params):
@@ -90,7 +90,7 @@ def test_actor_loss_samples_actions_in_random_mode():
     actor = torch.nn.ModuleList([actor])  # a parametrised module is needed for convert_to_functional
     recording = TensorDictModule(record, ["observation"], ["action"])
     recording.extra = actor  # give it parameters
-    loss = VDRLLoss(recording, make_critic())
+    loss = VDRLLoss(recording, make_critic(), entropy=False)
     loss.actor_loss(make_batch())
     assert seen and all(mode == ExplorationType.RANDOM for mode in seen)
 
@@ -101,7 +101,7 @@ def test_target_params_unchanged_by_backward_and_moved_by_tau():
     before = {name: getattr(loss, name).clone() for name in ("target_value_network_params", "target_actor_network_params")}
     optimizer = torch.optim.SGD(loss.parameters(), lr=0.5)
     out = loss(make_batch())
-    (out["loss_value"] + out["loss_actor"] + out["loss_alpha"]).backward()
+    (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
     for name, old in before.items():
         assert (getattr(loss, name) == old).all()
     optimizer.step()
@@ -142,12 +142,12 @@ def test_reductions(reduction):
     torch.manual_seed(11)
     out = loss(data.clone())
     reduce = {"mean": torch.mean, "sum": torch.sum, "none": lambda x: x}[reduction]
-    for key in ("loss_value", "loss_actor", "loss_alpha"):
+    for key in ("loss_qvalue", "loss_actor", "loss_alpha"):
         torch.testing.assert_close(out[key], reduce(per_element[key]), rtol=1e-4, atol=1e-4)
     if reduction == "none":
-        assert out.batch_size == (16,) and out["loss_value"].shape == (16,) and out["q_estimate"].shape == (16,)
+        assert out.batch_size == (16,) and out["loss_qvalue"].shape == (16,) and out["q_estimate"].shape == (16,)
     else:
-        assert out["loss_value"].shape == () and out["alpha"].shape == ()
+        assert out["loss_qvalue"].shape == () and out["alpha"].shape == ()
 
 
 def test_state_dict_round_trip():
@@ -180,12 +180,14 @@ def test_single_critic_is_copied_and_reinitialised_list_keeps_its_members():
     for i, member in enumerate(critics):
         torch.testing.assert_close(loss.value_network_params["condition_layer", "weight"][i], member.denoiser.condition_layer.weight)
     single = VDRLLoss(make_tanh_actor(), make_critic(), num_value_nets=1)
-    assert torch.isfinite(single(make_batch())["loss_value"])
+    assert torch.isfinite(single(make_batch())["loss_qvalue"])
 
 
 def test_entropy_switch_and_deterministic_actor():
     assert "loss_alpha" not in VDRLLoss(make_tanh_actor(), make_critic(), entropy=False)(make_batch()).keys()
-    assert "loss_alpha" not in VDRLLoss(make_deterministic_actor(), make_critic())(make_batch()).keys()
+    assert "loss_alpha" not in VDRLLoss(make_deterministic_actor(), make_critic(), entropy=False)(make_batch()).keys()
+    with pytest.raises(ValueError, match="entropy=True needs a stochastic actor.*TensorDictModule.*entropy=False"):
+        VDRLLoss(make_deterministic_actor(), make_critic())
     loss = VDRLLoss(make_tanh_actor(), make_critic())
     assert loss.target_entropy.item() == -ACT_DIM
 
@@ -220,16 +222,15 @@ def test_nan_target_is_reported():
 
 def test_value_estimates_reach_the_true_return():
     """r = 100 forever, gamma = 0.8: every Q is exactly 500. Checks magnitudes, not just rankings."""
-    loss = VDRLLoss(make_deterministic_actor(), make_critic(width=64), gamma=0.8)
+    loss = VDRLLoss(make_deterministic_actor(), make_critic(width=64), gamma=0.8, entropy=False)
     updater = loss.make_target_updater(tau=0.1)
-    assert loss.return_normalizer.target_rate == 0.1
     optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), 1e-3)
     for _ in range(700):
         data = make_batch(64)
         data["next", "reward"].fill_(100.0)
         out = loss(data)
         optimizer.zero_grad()
-        out["loss_value"].backward()
+        out["loss_qvalue"].backward()
         optimizer.step()
         updater.step()
     q = loss.q_estimate(torch.randn(256, OBS_DIM), torch.rand(256, ACT_DIM) * 2 - 1)
@@ -243,7 +244,7 @@ def _diffusion_actor():
 @pytest.mark.parametrize("make_actor", [make_tanh_actor, make_deterministic_actor, _diffusion_actor])
 def test_short_training_loop_with_each_actor_kind(make_actor):
     actor = make_actor()
-    loss = VDRLLoss(actor, make_critic())
+    loss = VDRLLoss(actor, make_critic(), entropy=make_actor is make_tanh_actor)
     updater = loss.make_target_updater(tau=0.05)
     optimizer = torch.optim.Adam(loss.parameters(), 1e-3)
     actor_before = loss.actor_network_params.clone()
@@ -354,9 +355,9 @@ def test_independent_selection_trains_each_critic_on_its_own_target(monkeypatch)
     seen = {}
     real = loss_module.ensemble_denoising_loss
 
-    def spy(critic, params, observation, action, target, per_member_targets=False):
+    def spy(critic, params, observation, action, target, per_member_targets=False, **kwargs):
         seen.update(target=target.clone(), per_member=per_member_targets)
-        return real(critic, params, observation, action, target, per_member_targets=per_member_targets)
+        return real(critic, params, observation, action, target, per_member_targets=per_member_targets, **kwargs)
 
     monkeypatch.setattr(loss_module, "ensemble_denoising_loss", spy)
     torch.manual_seed(4)

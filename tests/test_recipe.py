@@ -76,7 +76,7 @@ def test_smoke_run_writes_curves_config_and_checkpoint(tiny_run):
     assert any(frame % 100 for frame in shown), shown  # it moved inside a batch of 100 frames, between updates
     logged = scalars(run_dir)
     for tag in ("eval/return_mean", "eval/return_std", "eval/q_bias", "train/loss_value", "train/loss_actor",
-                "train/alpha", "train/q_estimate", "time/fps", "time/update_ms"):
+                "train/alpha", "train/entropy", "train/q_estimate", "time/fps", "time/update_ms"):
         assert tag in logged, tag
     assert [step for step, _ in logged["eval/return_mean"]] == [200, 400]
     assert [step for step, _ in logged["eval/q_bias"]] == [200, 400]

@@ -129,7 +129,7 @@ def test_sigterm_stops_cleanly_and_the_run_resumes(tmp_path):
 def test_nan_in_a_batch_stops_the_run_naming_the_step(tmp_path):
     result = run_recipe([*TINY, "debug.nan_reward_at_frame=250", "checkpoint.interval=200"], tmp_path)
     assert result.returncode != 0
-    assert "Divergence at frame 300" in result.stderr and "loss_value" in result.stderr
+    assert "Divergence at frame 300" in result.stderr and "loss_qvalue" in result.stderr
     run_dir = only_run_dir(tmp_path / "outputs")
     assert latest_checkpoint(run_dir).name == "step_000000000200"  # the last good one, not overwritten
 

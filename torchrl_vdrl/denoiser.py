@@ -31,7 +31,13 @@ class SinusoidalTimeEmbedding(nn.Module):
         self.register_buffer("frequencies", torch.exp(-scale * torch.arange(half, dtype=torch.float32)))
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
-        angles = t.to(self.frequencies.dtype).unsqueeze(-1) * self.frequencies
+        return self.embed(t, self.frequencies)
+
+    @staticmethod
+    def embed(t: torch.Tensor, frequencies: torch.Tensor) -> torch.Tensor:
+        """``[*t.shape, dim]`` from given ``frequencies`` (``[..., dim / 2]``, broadcast against ``t``): the
+        ensemble's fast path passes every member's stacked buffer."""
+        angles = t.to(frequencies.dtype).unsqueeze(-1) * frequencies
         return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
@@ -120,7 +126,7 @@ class DenoisingMLP(nn.Module):
     def condition(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The first-layer contribution of (s, a) and the first-layer bias, shape ``[*batch, width]``;
         constant along a chain."""
-        self._check(observation, action)
+        self.check_inputs(observation, action)
         return torch.nn.functional.linear(
             torch.cat([observation, action], dim=-1), self.condition_layer.weight, self.input_layer.bias
         )
@@ -129,10 +135,11 @@ class DenoisingMLP(nn.Module):
         """m(s, a), shape ``[*batch, 1]``, in the normalised return space; ``None`` without a location head."""
         if self.location_net is None:
             return None
-        self._check(observation, action)
+        self.check_inputs(observation, action)
         return self.location_net(torch.cat([observation, action], dim=-1))
 
-    def _check(self, observation: torch.Tensor, action: torch.Tensor) -> None:
+    def check_inputs(self, observation: torch.Tensor, action: torch.Tensor) -> None:
+        """Raises ``ValueError`` naming the mismatch unless (s, a) have this denoiser's sizes and one batch shape."""
         if observation.shape[-1:] != (self.observation_dim,):
             raise ValueError(
                 f"observation has shape {tuple(observation.shape)}, but the denoiser expects a last "

@@ -38,6 +38,10 @@ COUPLINGS = ("shared", "independent")
 class _StackedDenoisingMLP:
     """N :class:`DenoisingMLP` members from stacked weights, with a flat batch ``[B]``.
 
+    Every tensor comes from ``params``; ``module`` gives only the structure (layer order, parameter-free
+    activations), so a loss moved with ``.to(device)`` or ``.double()`` never meets the module's own,
+    unmoved, initial tensors.
+
     Shapes: ``condition`` ``[N, 1, B, W]``; ``time_features`` ``[T, N, 1, 1, W]`` (``time_table``
     ``[N, T, W]``); ``denoise`` takes x ``[N, K, B, 1]`` and returns ``[N, K, B, 1]``.
     """
@@ -54,7 +58,7 @@ class _StackedDenoisingMLP:
         return torch.baddbmm(self.params.get((*prefix, "bias")).unsqueeze(-2), x, weight)
 
     def condition(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        self.module.condition(observation[:1], action[:1])  # validates the shapes
+        self.module.check_inputs(observation, action)
         inputs = torch.cat([observation, action], dim=-1)
         n = self.params.batch_size[0]
         weight = self.params.get(("condition_layer", "weight")).transpose(-1, -2)
@@ -74,7 +78,8 @@ class _StackedDenoisingMLP:
     def time_table(self, steps: torch.Tensor) -> torch.Tensor:
         """``[N, len(steps), W]``: the time features of every member at every step."""
         embedding = self.module.time_embedding
-        h = embedding[0](steps).expand(self.params.batch_size[0], -1, -1)
+        frequencies = self.params.get(("time_embedding", "0", "frequencies")).unsqueeze(-2)  # [N, 1, dim / 2]
+        h = embedding[0].embed(steps, frequencies)
         h = self._linear(("time_embedding", "1"), h)
         h = embedding[2](h)
         h = self._linear(("time_embedding", "3"), h)
@@ -112,13 +117,16 @@ def ensemble_sample(
     target: bool = False,
     reference: bool = False,
     coupling: str = "independent",
+    randomness: str = "error",
 ) -> torch.Tensor:
     """Return samples of every member, shape ``[N, num_samples, *batch, 1]``.
 
     ``params`` holds the N members' denoiser weights, stacked along dim 0; ``noise``
     (``[N, T, num_samples, *batch, 1]``) is drawn when ``None``, one draw shared by all members with
     ``coupling="shared"`` (see the module doc). ``target=True``: the params are target copies,
-    de-normalised with the target statistics. ``reference=True`` takes the vmap path.
+    de-normalised with the target statistics. ``reference=True`` takes the vmap path, whose ``torch.vmap``
+    runs with ``randomness`` (the loss's ``vmap_randomness``): the chain's noise is drawn outside, so only a
+    denoiser with random layers (dropout) needs ``"different"``.
     """
     check_count("num_samples", num_samples)
     check_coupling(coupling)
@@ -134,7 +142,7 @@ def ensemble_sample(
             with member_params.to_module(critic.denoiser, preserve_module_state=False):
                 return critic.sample(observation, action, num_samples, noise=member_noise, target=target)
 
-        return torch.vmap(member, randomness="different")(params, noise)
+        return torch.vmap(member, randomness=randomness)(params, noise)
     stacked = _StackedDenoisingMLP(critic.denoiser, params)
     flat_observation, flat_action = _flat(observation, action)
     steps = torch.arange(critic.num_steps, device=observation.device)
@@ -157,13 +165,14 @@ def ensemble_denoising_loss(
     t: torch.Tensor | None = None,
     noise: torch.Tensor | None = None,
     reference: bool = False,
+    randomness: str = "error",
 ) -> torch.Tensor:
     """Eq. 10 for every member, shape ``[N, *batch]``.
 
     ``target_return`` is ``[*batch, 1]`` (one target for all members) or, with
     ``per_member_targets=True``, ``[N, *batch, 1]``. ``t`` (``[N, *batch]``) and ``noise``
     (``[N, *batch, 1]``) are drawn when ``None``. The normaliser is left untouched: update it once,
-    outside, with :meth:`ReturnNormalizer.update_`.
+    outside, with :meth:`ReturnNormalizer.update_`. ``randomness``: as for :func:`ensemble_sample`.
     """
     n = params.batch_size[0]
     batch = observation.shape[:-1]
@@ -181,7 +190,7 @@ def ensemble_denoising_loss(
                     observation, action, member_target, update_normalizer=False, t=member_t, noise=member_noise
                 )
 
-        return torch.vmap(member, randomness="different")(params, target_return, t, noise)
+        return torch.vmap(member, randomness=randomness)(params, target_return, t, noise)
     if target_return.shape != (n, *batch, 1):
         raise ValueError(f"target_return has shape {tuple(target_return.shape)}; expected {(n, *batch, 1)}.")
     stacked = _StackedDenoisingMLP(critic.denoiser, params)

@@ -19,16 +19,15 @@ from dataclasses import dataclass
 import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives.value.functional import reward2go
 
 
 def discounted_returns_to_go(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
-    """G_t = r_t + gamma G_{t+1} along the last dimension, with G after the last step taken as 0."""
-    out = torch.empty_like(rewards)
-    running = torch.zeros_like(rewards[..., 0])
-    for t in range(rewards.shape[-1] - 1, -1, -1):
-        running = rewards[..., t] + gamma * running
-        out[..., t] = running
-    return out
+    """G_t = r_t + gamma G_{t+1} along the last dimension of a single episode, with G after the last step
+    taken as 0: TorchRL's ``reward2go`` with the episode ending at the last step."""
+    done = torch.zeros_like(rewards, dtype=torch.bool)
+    done[..., -1] = True
+    return reward2go(rewards.unsqueeze(-1), done.unsqueeze(-1), gamma, time_dim=-2).view_as(rewards)
 
 
 def tail_horizon(gamma: float, tail_tolerance: float) -> int:

@@ -5,6 +5,7 @@ Hydra themselves. The config layout is documented in ``conf/config.yaml`` and th
 """
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import torch
@@ -208,13 +209,15 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
 
 def make_optimizers(cfg: Any, loss: LossModule) -> dict[str, torch.optim.Optimizer]:
     optim = cfg.optim
+    # A CUDA graph replays Adam.step() too, which torch allows only for a capturable optimiser.
+    adam = functools.partial(torch.optim.Adam, capturable=bool(cfg.cudagraphs))
     critic_params = loss.value_network_params if isinstance(loss, VDRLLoss) else loss.qvalue_network_params
     optimizers = {
-        "actor": torch.optim.Adam(loss.actor_network_params.values(True, True), lr=optim.actor_lr),
-        "critic": torch.optim.Adam([p for p in critic_params.values(True, True) if p.requires_grad], lr=optim.critic_lr),
+        "actor": adam(loss.actor_network_params.values(True, True), lr=optim.actor_lr),
+        "critic": adam([p for p in critic_params.values(True, True) if p.requires_grad], lr=optim.critic_lr),
     }
     if isinstance(loss, SACLoss) or (isinstance(loss, VDRLLoss) and loss.entropy):  # TQCLoss is a SACLoss
-        optimizers["alpha"] = torch.optim.Adam([loss.log_alpha], lr=optim.alpha_lr)
+        optimizers["alpha"] = adam([loss.log_alpha], lr=optim.alpha_lr)
     return optimizers
 
 
@@ -243,14 +246,21 @@ def make_q_estimate(cfg: Any, loss: LossModule):
 
 
 def make_replay_buffer(cfg: Any, device: torch.device, scratch_dir: str | None = None) -> TensorDictReplayBuffer:
-    """A uniform buffer on the training device; ``replay_buffer.on_disk`` memory-maps it under the run dir."""
+    """A uniform buffer on the training device; ``replay_buffer.on_disk`` memory-maps it under the run dir.
+
+    A memory-mapped storage lives on the CPU (TorchRL's ``LazyMemmapStorage`` refuses other devices): its
+    sampled batches are moved to ``device`` by a transform, as TorchRL's sota recipes do."""
     rb = cfg.replay_buffer
+    device = torch.device(device)
     if rb.on_disk:
         # existsok: a resumed run maps the same files again before loading the checkpoint into them
-        storage = LazyMemmapStorage(rb.capacity, scratch_dir=scratch_dir, device=device, existsok=True)
+        storage = LazyMemmapStorage(rb.capacity, scratch_dir=scratch_dir, device="cpu", existsok=True)
     else:
         storage = LazyTensorStorage(rb.capacity, device=device)
-    return TensorDictReplayBuffer(storage=storage, batch_size=rb.batch_size)
+    buffer = TensorDictReplayBuffer(storage=storage, batch_size=rb.batch_size)
+    if rb.on_disk and device.type != "cpu":
+        buffer.append_transform(lambda batch: batch.to(device, non_blocking=True))
+    return buffer
 
 
 def make_collector(cfg: Any, policy: TensorDictModule, total_frames: int, init_random_frames: int, seed: int, device: torch.device) -> Collector:

@@ -13,13 +13,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictParams, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
 from ._checks import check_count
 from .critic import DiffusionCritic
 from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_sample
+from .policy import check_entropy_actor, sample_action
 from .target import SampleSelectionTarget
 
 REDUCTIONS = ("mean", "sum", "none")
@@ -41,25 +41,35 @@ class VDRLLoss(LossModule):
     - **target** (eq. 11, :class:`SampleSelectionTarget`): a' from the *target* policy, one return
       sample from each *target* critic, the smallest kept: y = r + gamma (1 - terminated) min_i Z_i(s', a')
       (minus alpha log pi'(a'|s') with the entropy term).
-    - ``loss_value`` (eq. 10 / 12): the DDPM noise-prediction loss of every critic on y, summed over
-      the critics. y first updates the shared return normaliser.
+    - ``loss_qvalue`` (eq. 10 / 12): the DDPM noise-prediction loss of every critic on y, summed over
+      the critics. y first updates the shared return normaliser. Named as TorchRL names the loss of
+      critics of (s, a) (``SACLoss``, ``TD3Loss``, ``TQCLoss``: ``loss_qvalue``; ``loss_value`` is for
+      state-value critics), so that code written for those losses reads this one unchanged.
     - ``loss_actor`` (eq. 13): -min_i (1/K) sum_k Z_i^k(s, a) with a ~ pi(.|s) reparameterised and the K
       samples drawn through the whole reverse chain, so the gradient flows into a (plus alpha log pi(a|s)
       with the entropy term). The critics' weights are detached: no gradient reaches them.
     - ``loss_alpha``: SAC's temperature loss -log(alpha) (log pi(a|s) + target_entropy), with the entropy term only.
 
-    Targets of the critics *and* of the actor (Algorithm 1, lines 13-14) are created here; update both
-    with TorchRL's ``SoftUpdate``, made by :meth:`make_target_updater` (``loss.make_target_updater(tau=0.005)``),
-    which also sets the return normaliser's target statistics to follow the same Polyak rate. A
-    ``SoftUpdate(loss, tau=...)`` built by hand works the same when its tau equals
-    ``critic.normalizer.target_rate`` (0.005 for both by default).
+    The loss trains its own stacked copies of the critics (TorchRL's functional pattern): the critic
+    objects passed in keep their initial weights; :meth:`get_critic` returns a trained one.
+
+    As TorchRL's losses do: a loss mask in the batch (``("collector", "mask")``, ``"shifted_valid"`` or the
+    ``set_loss_mask_key`` one) applies to every loss, diagnostic and the return statistics; a batch from a
+    prioritised buffer (it carries ``priority_weight``) weights every loss and gets a per-sample TD error
+    under ``td_error`` (``set_keys(priority=...)``), for ``update_tensordict_priority``.
+
+    Targets of the critics *and* of the actor (Algorithm 1, lines 13-14) are created here, and target
+    statistics of the return normaliser beside them; any TorchRL target updater moves all three together:
+    ``loss.make_target_updater(tau=0.005)`` (a ``SoftUpdate``), ``SoftUpdate(loss, tau=...)`` or
+    ``HardUpdate(loss, ...)`` built by hand.
 
     Choices where the paper is silent (each a switch):
 
     - ``entropy=True``: eq. 13 has no entropy term, but a Gaussian policy trained on it collapses; its
       ancestor DSAC-T uses SAC's soft objective with automatic temperature and target entropy -|A|.
-      ``entropy=False`` gives eq. 13 as written. An actor that writes no log-probability (a
-      deterministic or a diffusion actor) gets no entropy term whatever this says.
+      ``entropy=False`` gives eq. 13 as written, and is required for an actor without a distribution
+      (a deterministic or a diffusion actor). log pi comes from the actor's distribution, scored on the
+      same draw as the action (``torchrl_vdrl.policy``), whatever the actor writes.
     - ``num_samples=1``: the Monte-Carlo size of eq. 13's expectation. One reparameterised sample is an
       unbiased gradient of each critic's mean and keeps the update's cost at one chain per critic.
     - ``coupling="shared"``: eq. 11 takes the minimum over one sample of each target critic but does not
@@ -73,9 +83,9 @@ class VDRLLoss(LossModule):
       location m(s, a) (the second fix of the known-Q benchmark) in :class:`DenoisingMLP`.
 
     Args:
-        actor_network: a TorchRL actor that writes ``action`` (and ``action_log_prob`` for the entropy
-            term): ``ProbabilisticActor`` with ``TanhNormal(return_log_prob=True)``, a deterministic
-            ``TensorDictModule``, or ``torchrl.modules.DiffusionActor``.
+        actor_network: a TorchRL actor that writes ``action``: a ``ProbabilisticActor`` (e.g. ``TanhNormal``;
+            the entropy term scores its distribution), or, with ``entropy=False``, a deterministic
+            ``TensorDictModule`` or ``torchrl.modules.DiffusionActor``.
         value_network: one :class:`DiffusionCritic` (copied ``num_value_nets`` times, the copies
             re-initialised independently) or a list of ``num_value_nets`` separately built ones. The
             first critic's schedule and normaliser serve every member and every target copy.
@@ -86,7 +96,8 @@ class VDRLLoss(LossModule):
         coupling: ``"shared"``: the N critics sample from the same chain noise, in the target, the actor
             loss and ``q_estimate`` (see above); ``"independent"``: separate noise per critic.
         num_samples: K, return samples per critic in the actor loss.
-        entropy: whether to add SAC's entropy term with automatic temperature (see above).
+        entropy: whether to add SAC's entropy term with automatic temperature (see above); needs an actor
+            with a distribution (``get_dist``), else ``ValueError``.
         alpha_init: initial temperature.
         target_entropy: the temperature's target; ``"auto"`` is -|A|.
         gamma: discount of the TD(0) value estimator (0.99 when ``None``).
@@ -112,8 +123,8 @@ class VDRLLoss(LossModule):
         ...              "terminated": torch.zeros(8, 1, dtype=torch.bool)}}, [8])
         >>> out = loss(data)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
-        ['loss_actor', 'loss_alpha', 'loss_value']
-        >>> (out["loss_value"] + out["loss_actor"] + out["loss_alpha"]).backward()
+        ['loss_actor', 'loss_alpha', 'loss_qvalue']
+        >>> (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
         >>> updater.step()
     """
 
@@ -123,20 +134,23 @@ class VDRLLoss(LossModule):
 
         Attributes:
             action: the action taken in the data, and the key actors write. Defaults to ``"action"``.
-            log_prob: the log-probability the actor writes. Defaults to ``"action_log_prob"``.
             value: where the selected next-state return is handed to the value estimator.
                 Defaults to ``"state_value"``.
             value_target: where the target return is written. Defaults to ``"value_target"``.
             reward, done, terminated: the ``"next"`` entries read by the value estimator.
+            priority: where the per-sample TD error is written for a prioritised buffer. Defaults to ``"td_error"``.
+            priority_weight: the importance weights a prioritised buffer writes; when the batch has them the
+                losses are weighted and the TD error is written. Defaults to ``"priority_weight"``.
         """
 
         action: NestedKey = "action"
-        log_prob: NestedKey = "action_log_prob"
         value: NestedKey = "state_value"
         value_target: NestedKey = "value_target"
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
+        priority: NestedKey = "td_error"
+        priority_weight: NestedKey = "priority_weight"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -148,6 +162,8 @@ class VDRLLoss(LossModule):
     value_network: nn.Module
     value_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
+    return_normalizer_params: TensorDictParams
+    target_return_normalizer_params: TensorDictParams
 
     def __init__(
         self,
@@ -194,9 +210,15 @@ class VDRLLoss(LossModule):
         # Registered so that state_dict and .to() carry them; they are the first critic's own modules.
         self.noise_schedule = critic.schedule
         self.return_normalizer = critic.normalizer
+        # The normaliser's statistics as a source / target pair: any TorchRL target updater stepping this loss
+        # moves the target statistics with the target weights (see ReturnNormalizer).
+        self.return_normalizer_params = critic.normalizer.statistics
+        self.target_return_normalizer_params = critic.normalizer.target_statistics
+        self._has_update_associated["return_normalizer"] = False
 
-        self.entropy = bool(entropy) and self.tensor_keys.log_prob in actor_network.out_keys
+        self.entropy = bool(entropy)
         if self.entropy:
+            check_entropy_actor(actor_network)
             if target_entropy == "auto":
                 target_entropy = -float(critic.denoiser.action_dim)
             self.register_buffer("target_entropy", torch.tensor(float(target_entropy)))
@@ -207,12 +229,27 @@ class VDRLLoss(LossModule):
         )
 
     def make_target_updater(self, tau: float = 0.005) -> SoftUpdate:
-        """TorchRL's ``SoftUpdate`` for the critics' and the actor's targets, with the return normaliser's
-        target statistics set to follow the same rate tau (see ``ReturnNormalizer``)."""
+        """TorchRL's ``SoftUpdate`` at rate tau for the critics', the actor's and the return statistics' targets."""
         if not 0 < tau <= 1:
             raise ValueError(f"tau must lie in (0, 1], got {tau!r}.")
-        self.return_normalizer.target_rate = tau
         return SoftUpdate(self, tau=tau)
+
+    def get_critic(self, index: int = 0, *, target: bool = False) -> DiffusionCritic:
+        """A standalone :class:`DiffusionCritic` with the trained weights of critic ``index`` (its target
+        copy's with ``target=True``), on the loss's device and dtype, sharing no tensor with the loss.
+
+        The critics given to the constructor keep their initial weights: like every TorchRL objective
+        (``LossModule.get_stateful_net``), the loss trains its own stacked copies. The copy carries the
+        schedule and the return normaliser's current statistics; draw from a target copy with
+        ``sample(..., target=True)``, which de-normalises with the target statistics.
+        """
+        if not 0 <= index < self.num_value_nets:
+            raise IndexError(f"critic index {index} is out of range: the loss has {self.num_value_nets} critics.")
+        params = self.target_value_network_params if target else self.value_network_params
+        critic = copy.deepcopy(self.critic)
+        state = {".".join(key): value.detach().clone() for key, value in params[index].items(True, True)}
+        critic.denoiser.load_state_dict(state, assign=True)  # assign: keep the loss's dtype and device
+        return critic
 
     @staticmethod
     def _ensemble_members(value_network, num_value_nets: int) -> list[DiffusionCritic]:
@@ -233,7 +270,7 @@ class VDRLLoss(LossModule):
 
     def _target_keys(self) -> dict:
         keys = self.tensor_keys
-        return {"action_key": keys.action, "log_prob_key": keys.log_prob, "value_key": keys.value,
+        return {"action_key": keys.action, "value_key": keys.value,
                 "value_target_key": keys.value_target}
 
     # ----------------------------------------------------------------------------- TorchRL plumbing
@@ -271,10 +308,10 @@ class VDRLLoss(LossModule):
             value_network=None,
             **hp,
         )
-        selection = self.__dict__.get("sample_selection")
-        if selection is not None:
-            selection.value_estimator = self._value_estimator
         return self
+
+    def _make_vmap(self) -> None:
+        """Nothing to rebuild on ``set_vmap_randomness``: the ensemble reads ``vmap_randomness`` at every call."""
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -295,7 +332,7 @@ class VDRLLoss(LossModule):
 
     @property
     def out_keys(self) -> list[str]:
-        keys = ["loss_value", "loss_actor", "q_estimate", "target_return"]
+        keys = ["loss_qvalue", "loss_actor", "q_estimate", "target_return"]
         if self.entropy:
             keys += ["loss_alpha", "alpha", "entropy"]
         return keys
@@ -325,76 +362,114 @@ class VDRLLoss(LossModule):
             shape = tensordict.get(key).shape
             if shape[-1:] != (size,):
                 raise ValueError(f"VDRLLoss: {key!r} has shape {tuple(shape)}, but the critic expects {name}={size}.")
-        loss_value, value_info = self.value_loss(tensordict)
+        loss_qvalue, value_info = self.value_loss(tensordict)
         loss_actor, actor_info = self.actor_loss(tensordict)
+        if "td_error" in value_info:
+            tensordict.set(self.tensor_keys.priority, value_info["td_error"])
         out = {
-            "loss_value": loss_value,
+            "loss_qvalue": loss_qvalue,
             "loss_actor": loss_actor,
-            "q_estimate": self._reduce_diagnostic(actor_info["q_estimate"]),
-            "target_return": self._reduce_diagnostic(value_info["target_return"]),
+            "q_estimate": self._reduce_diagnostic(actor_info["q_estimate"], tensordict),
+            "target_return": self._reduce_diagnostic(value_info["target_return"], tensordict),
         }
         if self.entropy:
             log_prob = actor_info["log_prob"]
-            out["loss_alpha"] = self.alpha_loss(log_prob)
+            out["loss_alpha"] = self.alpha_loss(log_prob, tensordict)
             out["alpha"] = self._alpha.expand(log_prob.shape) if self.reduction == "none" else self._alpha
-            out["entropy"] = self._reduce_diagnostic(-log_prob)
+            out["entropy"] = self._reduce_diagnostic(-log_prob, tensordict)
         batch_size = tensordict.batch_size if self.reduction == "none" else []
         return TensorDict(out, batch_size=batch_size)
 
-    def _reduce_diagnostic(self, value: torch.Tensor) -> torch.Tensor:
-        return value if self.reduction == "none" else value.mean()
+    def _reduce_diagnostic(self, value: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        """A batch mean over the valid elements (the loss mask's), unweighted; ``reduction="none"``: as is."""
+        return value if self.reduction == "none" else self._reduce_loss(value, tensordict, reduction="mean")
+
+    def _valid(self, tensordict: TensorDictBase, shape: torch.Size) -> torch.Tensor | None:
+        """The loss mask TorchRL's ``_reduce_loss`` would apply (``("collector", "mask")``, ``"shifted_valid"``, or
+        the key set with ``set_loss_mask_key``), as a ``[*batch]`` boolean; ``None`` without one."""
+        mask = None
+        for key in self._loss_mask_keys():
+            found = tensordict.get(key, default=None)
+            if found is not None:
+                found = self._expand_loss_mask(found, torch.empty(shape, device="meta"))
+                mask = found if mask is None else mask & found
+        return mask
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Eq. 10 on the eq. 11 target, summed over the critics; per element ``[*batch]`` before reduction."""
         keys = self.tensor_keys
+        # The estimator the loss holds now: make_value_estimator's, or one assigned to loss.value_estimator.
+        self.sample_selection.value_estimator = self.value_estimator
         target_td = tensordict.select(*self.sample_selection.in_keys, strict=False)
         self.sample_selection(
             target_td,
             value_params=self.target_value_network_params,
             actor_params=self.target_actor_network_params,
             alpha=self._alpha if self.entropy else None,
+            randomness=self.vmap_randomness,
         )
         target = target_td.get(keys.value_target)
         independent = self.sample_selection.selection == "independent"
         if independent:
             target = target.movedim(-2, 0)  # [N, *batch, 1]: one target per critic
+        valid = self._valid(tensordict, tensordict.batch_size)
+        if valid is not None:
+            # Masked elements (padding) neither count nor poison: zeroed before the loss (a NaN there would
+            # reach the gradient through torch.where), left out of the check and of the statistics.
+            target = torch.where(valid.unsqueeze(-1), target, torch.zeros_like(target))
+        scored = target if valid is None else target[..., valid, :]
         if self.check_finite:
-            self._check_finite(target, "the target return")
+            self._check_finite(scored, "the target return")
         if self.training:
-            self.return_normalizer.update_(target)
+            self.return_normalizer.update_(scored)
         observation = tensordict.get(self.critic.in_keys[0])
         action = tensordict.get(keys.action)
         loss = ensemble_denoising_loss(
-            self.critic, self.value_network_params, observation, action, target, per_member_targets=independent
+            self.critic, self.value_network_params, observation, action, target, per_member_targets=independent,
+            randomness=self.vmap_randomness,
         ).sum(0)
         target_mean = target.mean(0) if independent else target
-        return self._reduce_loss(loss, tensordict), {"target_return": target_mean.squeeze(-1)}
+        info = {"target_return": target_mean.squeeze(-1)}
+        weights = self._maybe_get_priority_weight(tensordict)
+        if weights is not None:
+            info["td_error"] = self._td_error(observation, action, target)
+        return self._reduce_loss(loss, tensordict, weights=weights), info
+
+    @torch.no_grad()
+    def _td_error(self, observation: torch.Tensor, action: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """|y - Z_i(s, a)| per sample, the largest over the critics (as ``SACLoss``), with one return draw per
+        critic as its estimate of the mean: unbiased, its noise the critic's own spread. One extra chain per
+        update, drawn only for batches from a prioritised buffer (those that carry priority weights)."""
+        samples = ensemble_sample(self.critic, self.value_network_params.detach(), observation, action, coupling=self.coupling,
+                                  randomness=self.vmap_randomness)
+        return (target - samples[:, 0]).abs().amax(0).squeeze(-1)
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Eq. 13 (plus the entropy term): -min_i mean_k Z_i^k(s, a), a ~ pi(.|s)."""
         keys = self.tensor_keys
         actor_td = tensordict.select(*self.actor_network.in_keys, strict=False).copy()
-        # LossModule runs losses in deterministic mode; eq. 13's expectation is over a ~ pi, so sample.
-        with set_exploration_type(ExplorationType.RANDOM), self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            actor_td = self.actor_network(actor_td)
-        action = actor_td.get(keys.action)
+        # LossModule runs losses in deterministic mode; eq. 13's expectation is over a ~ pi: sample_action samples.
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            action, log_prob = sample_action(self.actor_network, actor_td, keys.action, with_log_prob=self.entropy)
         observation = tensordict.get(self.critic.in_keys[0])
         samples = ensemble_sample(
-            self.critic, self.value_network_params.detach(), observation, action, self.num_samples, coupling=self.coupling
+            self.critic, self.value_network_params.detach(), observation, action, self.num_samples, coupling=self.coupling,
+            randomness=self.vmap_randomness,
         )
         q_estimate = samples.mean(1).min(0).values.squeeze(-1)  # Eq. 13: min over critics of the MC mean
         loss = -q_estimate
         info = {"q_estimate": q_estimate.detach()}
         if self.entropy:
-            log_prob = actor_td.get(keys.log_prob)
             loss = loss + self._alpha * log_prob
             info["log_prob"] = log_prob.detach()
-        return self._reduce_loss(loss, tensordict), info
+        return self._reduce_loss(loss, tensordict, weights=self._maybe_get_priority_weight(tensordict)), info
 
-    def alpha_loss(self, log_prob: torch.Tensor) -> torch.Tensor:
-        """SAC's temperature loss; reaches ``log_alpha`` only."""
+    def alpha_loss(self, log_prob: torch.Tensor, tensordict: TensorDictBase | None = None) -> torch.Tensor:
+        """SAC's temperature loss; reaches ``log_alpha`` only. With the batch's ``tensordict``, its loss mask and
+        priority weights apply, as to the other losses."""
         loss = -self.log_alpha * (log_prob + self.target_entropy)
-        return self._reduce_loss(loss)
+        weights = None if tensordict is None else self._maybe_get_priority_weight(tensordict)
+        return self._reduce_loss(loss, tensordict, weights=weights)
 
     @staticmethod
     def _check_finite(value: torch.Tensor, what: str) -> None:
@@ -409,5 +484,6 @@ class VDRLLoss(LossModule):
     ) -> torch.Tensor:
         """The estimated Q(s, a), shape ``[*batch]``: min over critics of the mean of ``num_samples`` draws."""
         params = self.target_value_network_params if target else self.value_network_params
-        samples = ensemble_sample(self.critic, params, observation, action, num_samples, target=target, coupling=self.coupling)
+        samples = ensemble_sample(self.critic, params, observation, action, num_samples, target=target, coupling=self.coupling,
+                                  randomness=self.vmap_randomness)
         return samples.mean(1).min(0).values.squeeze(-1)

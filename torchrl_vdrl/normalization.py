@@ -25,14 +25,23 @@ Target copies: a target critic is a Polyak average of the online critic's weight
 were trained to produce *normalised* returns under the statistics of their time. De-normalising its
 samples with the *current* statistics amplifies them by scale_now / scale_then: while returns grow,
 scale grows, the amplified targets widen, scale grows faster, and the estimates run away (seen on
-Pendulum: Q near -1e18 after 2 000 updates). So the normaliser also keeps ``target_loc`` and
-``target_var``, the Polyak averages of ``loc`` and ``var`` with the rate of the target networks
-(``target_rate``, the paper's tau = 0.005), updated once per ``update_`` as SoftUpdate updates the
-weights once per step; target critics de-normalise with them (``denormalize(x, target=True)``).
+Pendulum: Q near -1e18 after 2 000 updates). So the normaliser also keeps target statistics, which
+target critics de-normalise with (``denormalize(x, target=True)``), and they must move exactly as the
+target weights do. They are therefore TorchRL *target parameters*: ``statistics`` (loc, var) and
+``target_statistics`` are ``TensorDictParams`` that :class:`~torchrl_vdrl.VDRLLoss` registers as
+``return_normalizer_params`` / ``target_return_normalizer_params``, so whatever target updater steps the
+loss (``SoftUpdate`` at any tau, ``HardUpdate``, one step per several loss calls) moves the statistics in
+the same step by the same rule, and a loss called for evaluation only moves nothing. TorchRL's updaters
+follow only sources that require grad: that is the one reason the loc and var buffers are flagged
+``requires_grad``. They are not parameters, and never trained by gradient (every read is detached).
+The first batch of targets also sets the target statistics (the targets start as copies of a critic
+that has seen no return yet).
 """
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictParams
 from torch import nn
 
 
@@ -46,25 +55,38 @@ class ReturnNormalizer(nn.Module):
             which is the DDPM of the paper taken literally.
     """
 
-    def __init__(
-        self, momentum: float = 0.01, min_scale: float = 1e-2, enabled: bool = True, target_rate: float = 0.005
-    ) -> None:
+    def __init__(self, momentum: float = 0.01, min_scale: float = 1e-2, enabled: bool = True) -> None:
         super().__init__()
         if not 0 < momentum <= 1:
             raise ValueError(f"momentum must lie in (0, 1], got {momentum!r}.")
-        if not 0 < target_rate <= 1:
-            raise ValueError(f"target_rate must lie in (0, 1], got {target_rate!r}.")
-        self.target_rate = target_rate
         if not min_scale > 0:
             raise ValueError(f"min_scale must be > 0, got {min_scale!r}.")
         self.momentum = momentum
         self.min_scale = min_scale
         self.enabled = enabled
-        self.register_buffer("loc", torch.zeros(()))
-        self.register_buffer("var", torch.ones(()))
+        # Buffers flagged requires_grad only so that TorchRL's target updaters follow them (see the module doc):
+        # not parameters (no optimiser sees them), and every read is detached.
+        self.statistics = TensorDictParams(
+            TensorDict(loc=torch.zeros(()).requires_grad_(), var=torch.ones(()).requires_grad_()), no_convert=True
+        )
+        self.target_statistics = TensorDictParams(TensorDict(loc=torch.zeros(()), var=torch.ones(())), no_convert=True)
         self.register_buffer("count", torch.zeros(()))
-        self.register_buffer("target_loc", torch.zeros(()))
-        self.register_buffer("target_var", torch.ones(()))
+
+    @property
+    def loc(self) -> torch.Tensor:
+        return self.statistics["loc"].detach()
+
+    @property
+    def var(self) -> torch.Tensor:
+        return self.statistics["var"].detach()
+
+    @property
+    def target_loc(self) -> torch.Tensor:
+        return self.target_statistics["loc"]
+
+    @property
+    def target_var(self) -> torch.Tensor:
+        return self.target_statistics["var"]
 
     @property
     def scale(self) -> torch.Tensor:
@@ -76,19 +98,20 @@ class ReturnNormalizer(nn.Module):
 
     @torch.no_grad()
     def update_(self, target: torch.Tensor) -> None:
-        """Folds one batch of raw targets into the statistics (no-op when disabled)."""
+        """Folds one batch of raw targets into the online statistics (no-op when disabled); the target statistics
+        move only with the target networks, but for the first batch, which sets them."""
         if not self.enabled:
             return
-        target = target.detach().to(self.loc.dtype)
+        loc, var = self.loc, self.var  # detached views: the in-place updates below reach the parameters
+        target = target.detach().to(loc.dtype)
         batch_var, batch_mean = torch.var_mean(target, correction=0)
         w = (1 / (self.count + 1)).clamp_min(self.momentum)
-        delta = batch_mean - self.loc
-        self.var.copy_((1 - w) * self.var + w * batch_var + w * (1 - w) * delta.square())
-        self.loc.add_(w * delta)
-        # Polyak average for the target copies; the first batch sets them (the targets start as copies).
-        rate = torch.where(self.count == 0, 1.0, self.target_rate)
-        self.target_loc.lerp_(self.loc, rate)
-        self.target_var.lerp_(self.var, rate)
+        delta = batch_mean - loc
+        var.copy_((1 - w) * var + w * batch_var + w * (1 - w) * delta.square())
+        loc.add_(w * delta)
+        first = (self.count == 0).to(loc.dtype)  # branch-free: no host sync
+        self.target_loc.lerp_(loc, first)
+        self.target_var.lerp_(var, first)
         self.count.add_(1)
 
     def normalize(self, value: torch.Tensor) -> torch.Tensor:
@@ -105,4 +128,4 @@ class ReturnNormalizer(nn.Module):
         return value * self.scale + self.loc
 
     def extra_repr(self) -> str:
-        return f"momentum={self.momentum}, min_scale={self.min_scale}, enabled={self.enabled}, target_rate={self.target_rate}"
+        return f"momentum={self.momentum}, min_scale={self.min_scale}, enabled={self.enabled}"

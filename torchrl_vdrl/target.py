@@ -16,11 +16,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.value import TD0Estimator, ValueEstimatorBase
 
 from .critic import DiffusionCritic
 from .ensemble import check_coupling, ensemble_sample
+from .policy import sample_action
 
 SELECTION_RULES = ("min", "mean", "independent")
 
@@ -29,8 +29,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
     """Computes the bootstrapped target return of eq. 11 and writes it to ``value_target_key``.
 
     Args:
-        actor_network: the policy module; it must write ``action_key`` (and ``log_prob_key`` when
-            ``alpha`` is used). It is called on the ``"next"`` sub-tensordict, in random exploration mode.
+        actor_network: the policy module; it must write ``action_key``, and have a distribution
+            (``get_dist``) when ``alpha`` is used. It is called on the ``"next"`` sub-tensordict, in random
+            exploration mode (see ``torchrl_vdrl.policy``).
         value_network: the :class:`DiffusionCritic` that gives the structure of the target critics.
 
     Keyword Args:
@@ -42,7 +43,7 @@ class SampleSelectionTarget(TensorDictModuleBase):
             ``"independent"``: separate noise per critic. The paper does not say which; see
             ``torchrl_vdrl.ensemble`` for why it matters.
         value_estimator: the TorchRL estimator that discounts; defaults to TD(0) with gamma = 0.99.
-        action_key, log_prob_key, value_key, value_target_key: tensordict keys. ``value_key`` is where the
+        action_key, value_key, value_target_key: tensordict keys. ``value_key`` is where the
             selected next-state value is handed to the estimator.
         target_statistics: de-normalise the target critics' samples with the normaliser's target
             statistics (``True``, for Polyak-averaged target weights) or its online ones.
@@ -69,7 +70,6 @@ class SampleSelectionTarget(TensorDictModuleBase):
         coupling: str = "shared",
         value_estimator: ValueEstimatorBase | None = None,
         action_key: NestedKey = "action",
-        log_prob_key: NestedKey = "action_log_prob",
         value_key: NestedKey = "state_value",
         value_target_key: NestedKey = "value_target",
         target_statistics: bool = True,
@@ -85,7 +85,6 @@ class SampleSelectionTarget(TensorDictModuleBase):
         self.value_network = value_network
         self.value_estimator = value_estimator if value_estimator is not None else TD0Estimator(gamma=0.99, value_network=None)
         self.action_key = action_key
-        self.log_prob_key = log_prob_key
         self.value_target_key = value_target_key
         self.value_estimator.set_keys(value=value_key)
         self.out_keys = [value_target_key]
@@ -115,6 +114,7 @@ class SampleSelectionTarget(TensorDictModuleBase):
         value_params: TensorDictBase,
         actor_params: TensorDictBase | None = None,
         alpha: torch.Tensor | None = None,
+        randomness: str = "error",
     ) -> TensorDictBase:
         """Writes the target to ``tensordict[value_target_key]`` and returns ``tensordict``.
 
@@ -122,21 +122,22 @@ class SampleSelectionTarget(TensorDictModuleBase):
             value_params: the N target critics' denoiser weights, stacked along dim 0.
             actor_params: the target policy's weights (``None``: the actor module as it is).
             alpha: the entropy temperature of the soft target; ``None`` leaves the entropy term out.
+            randomness: ``torch.vmap``'s randomness on the ensemble's reference path (``VDRLLoss`` passes its
+                ``vmap_randomness``); see :func:`~torchrl_vdrl.ensemble.ensemble_sample`.
         """
         next_td = tensordict.get("next").select(*self.actor_network.in_keys, strict=False).copy()
         params_context = actor_params.to_module(self.actor_network, preserve_module_state=False) if actor_params is not None else nullcontext()
         # a' ~ pi'(. | s'): the paper samples the next action (a' ~ pi_phi-bar), so exploration is on.
-        with set_exploration_type(ExplorationType.RANDOM), params_context:
-            next_td = self.actor_network(next_td)
+        with params_context:
+            next_action, next_log_prob = sample_action(self.actor_network, next_td, self.action_key, with_log_prob=alpha is not None)
         next_observation = tensordict.get(("next", self.value_network.in_keys[0]))
-        next_action = next_td.get(self.action_key)
         next_samples = ensemble_sample(
             self.value_network, value_params, next_observation, next_action, target=self.target_statistics,
-            coupling=self.coupling,
+            coupling=self.coupling, randomness=randomness,
         )[:, 0]
         next_value = self.select(next_samples)  # Eq. 11: sample selection
         if alpha is not None:
-            next_value = next_value - alpha * next_td.get(self.log_prob_key).unsqueeze(-1)
+            next_value = next_value - alpha * next_log_prob.unsqueeze(-1)
         if self.selection == "independent":
             expanded = tensordict.expand(next_value.shape[0], *tensordict.batch_size)
             target = self.value_estimator.value_estimate(expanded, next_value=next_value).movedim(0, -2)
