@@ -7,7 +7,9 @@
 A full update is: loss, backward, optimiser steps, SoftUpdate. Both use 2x256 critics and a 2x256 tanh-Gaussian
 actor, batch 256; VDRL uses T diffusion steps, Mish critics and GeLU actor (the paper), SAC ReLU (TorchRL's
 recipe). Prints medians, the ratios VDRL / SAC, the multiply-add count of each update, the GFLOP/s reached,
-the GFLOP/s of a plain batched 256x256 matmul in the same run, and the latency of one action.
+the GFLOP/s of a plain batched 256x256 matmul in the same run, and the latency of one action. VDRL's
+critic-only step (its critics' loss alone, what ``algo.policy_delay`` = k runs k - 1 times out of k) is timed too,
+and the mean update at ``--policy-delay`` (default 2) is derived from the two.
 """
 from __future__ import annotations
 
@@ -55,9 +57,19 @@ def make_sac(args, device):
     return SACLoss(actor, qnet, num_qvalue_nets=2, action_spec=None, target_entropy=-float(args.act_dim))
 
 
-def make_update(loss):
+def make_update(loss, critic_only: bool = False):
+    """The recipe's update; ``critic_only``: VDRL's critic-only step of a delayed policy (no actor chain, no target)."""
     updater = SoftUpdate(loss, tau=0.005)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+
+    def critic_update(batch):
+        value, _ = loss.value_loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        value.backward()
+        optimizer.step()
+
+    if critic_only:
+        return critic_update
 
     def update(batch):
         out = loss(batch)
@@ -164,6 +176,7 @@ def main():
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-compile", action="store_true")
     parser.add_argument("--no-location-head", action="store_true", help="the denoiser without its location m(s, a)")
+    parser.add_argument("--policy-delay", type=int, default=2, help="k of the derived mean VDRL update at policy_delay=k")
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -173,10 +186,11 @@ def main():
     results = {"device": str(device), "args": vars(args)}
     if device.type == "cuda":
         results["device_name"] = torch.cuda.get_device_name()
-    for name, factory in (("vdrl", make_vdrl), ("sac", make_sac)):
+    for name, factory, critic_only in (("vdrl", make_vdrl, False), ("vdrl_critic_only", make_vdrl, True),
+                                       ("sac", make_sac, False)):
         for mode in modes:
             loss = factory(args, device)
-            update = make_update(loss)
+            update = make_update(loss, critic_only)
             if mode == "compile":
                 update = torch.compile(update)
                 start = time.perf_counter()
@@ -184,19 +198,25 @@ def main():
                 results[f"{name}_{mode}_compile_s"] = time.perf_counter() - start
             results[f"{name}_{mode}_ms"] = median_ms(lambda: update(data), args.repeats, 3, device)
             print(f"{name:5s} {mode:8s} {results[f'{name}_{mode}_ms']:8.2f} ms / update", flush=True)
-        results[f"{name}_inference_ms"] = inference_ms(factory(args, device), args, device)
+        if not critic_only:
+            results[f"{name}_inference_ms"] = inference_ms(factory(args, device), args, device)
     results["vdrl_gflop"] = vdrl_flops(args) / 1e9
     results["sac_gflop"] = sac_flops(args) / 1e9
     results["matmul_gflops"] = matmul_gflops(device, args.repeats)
-    rows = [("update, eager (ms)", results["vdrl_eager_ms"], results["sac_eager_ms"])]
-    if "compile" in modes:
-        rows.append(("update, compiled (ms)", results["vdrl_compile_ms"], results["sac_compile_ms"]))
+    k = args.policy_delay
+    rows = []
+    for mode in modes:
+        delayed = (results[f"vdrl_{mode}_ms"] + (k - 1) * results[f"vdrl_critic_only_{mode}_ms"]) / k
+        results[f"vdrl_policy_delay{k}_{mode}_ms"] = delayed
+        label = "eager" if mode == "eager" else "compiled"
+        rows += [(f"update, {label} (ms)", results[f"vdrl_{mode}_ms"], results[f"sac_{mode}_ms"]),
+                 (f"mean update, policy_delay={k}, {label}", delayed, results[f"sac_{mode}_ms"])]
     rows.append(("GFLOP per update", results["vdrl_gflop"], results["sac_gflop"]))
     rows.append(("actor inference, 1 obs (ms)", results["vdrl_inference_ms"], results["sac_inference_ms"]))
-    print(f"\n| {'figure':32s} | {'VDRL':>9s} | {'SAC':>9s} | {'VDRL / SAC':>10s} |")
-    print(f"|{'-' * 34}|{'-' * 11}|{'-' * 11}|{'-' * 12}|")
+    print(f"\n| {'figure':38s} | {'VDRL':>9s} | {'SAC':>9s} | {'VDRL / SAC':>10s} |")
+    print(f"|{'-' * 40}|{'-' * 11}|{'-' * 11}|{'-' * 12}|")
     for label, v, s in rows:
-        print(f"| {label:32s} | {v:9.3f} | {s:9.3f} | {v / s:10.2f} |")
+        print(f"| {label:38s} | {v:9.3f} | {s:9.3f} | {v / s:10.2f} |")
     for mode in modes:
         gflops = results["vdrl_gflop"] / (results[f"vdrl_{mode}_ms"] * 1e-3)
         results[f"vdrl_{mode}_gflops"] = gflops

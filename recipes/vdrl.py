@@ -100,13 +100,19 @@ def _divergence(metrics: TensorDictBase, loss: torch.nn.Module) -> list[str]:
 
 
 def make_update(loss: LossModule, optimizers: dict[str, torch.optim.Optimizer], target_updater: SoftUpdate,
-                actor_step: bool = True) -> Callable[[TensorDictBase], TensorDictBase]:
+                actor_step: bool = True) -> Callable[[TensorDictBase], TensorDictBase | None]:
     """One gradient step on a batch: every ``loss_*`` term, every optimiser, then the Polyak targets.
-    ``actor_step=False`` is TD3's critic-only step: no actor loss, no target update."""
+    ``actor_step=False`` is a critic-only step (``algo.policy_delay`` > 1): no actor or temperature loss, no
+    target update. VDRL then computes its critics' loss alone (no reverse chain for the actor) and returns
+    ``None``; TD3's loss computes every term and returns them."""
+    critics_alone = isinstance(loss, torchrl_vdrl.VDRLLoss) and not actor_step
 
-    def update(batch: TensorDictBase) -> TensorDictBase:
-        out = loss(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_") and (actor_step or k != "loss_actor"))
+    def update(batch: TensorDictBase) -> TensorDictBase | None:
+        if critics_alone:
+            out, total = None, loss.value_loss(batch)[0]
+        else:
+            out = loss(batch)
+            total = sum(v for k, v in out.items() if k.startswith("loss_") and (actor_step or k != "loss_actor"))
         for optimizer in optimizers.values():
             optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -114,7 +120,7 @@ def make_update(loss: LossModule, optimizers: dict[str, torch.optim.Optimizer], 
             optimizer.step()  # parameters left without a gradient (the actor's, on a critic-only step) stay
         if actor_step:
             target_updater.step()  # Algorithm 1, lines 13-14: Polyak targets of critics and policy
-        return out.detach()
+        return None if out is None else out.detach()
 
     return update
 
@@ -154,8 +160,9 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
             update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
         return update
 
-    # TD3's delayed policy updates: the actor and the targets move once every policy_delay critic updates
-    # (1 for the other algorithms). Counted within a batch, so a resumed run keeps the same rhythm.
+    # Delayed policy updates (TD3's 2; VDRL's algo.policy_delay, 1 as in Algorithm 1): the actor, the temperature
+    # and the targets move once every policy_delay critic updates. Counted within a batch, so a resumed run keeps
+    # the same rhythm.
     policy_delay = cfg.algo.get("policy_delay", 1)
     updates = {flag: compiled(make_update(loss, optimizers, target_updater, actor_step=flag))
                for flag in ((True, False) if policy_delay > 1 else (True,))}
@@ -207,7 +214,9 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                     outputs = []
                     with timeit("update"):
                         for i in range(num_updates):
-                            outputs.append(updates[i % policy_delay == 0](replay_buffer.sample()))
+                            out = updates[i % policy_delay == 0](replay_buffer.sample())
+                            if out is not None:  # VDRL's critic-only steps report nothing: metrics of the actor steps
+                                outputs.append(out)
                             if stop.signum is not None:
                                 break  # finish the current update, not the batch
                             if (i + 1) % BAR_EVERY == 0:  # frames whose updates are done

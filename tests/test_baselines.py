@@ -1,5 +1,5 @@
-"""The baselines' pieces of the harness: TD3's exploration and delayed policy updates, each algorithm's own Q
-estimate for the value-bias metric."""
+"""The baselines' pieces of the harness: TD3's exploration, delayed policy updates (TD3's and VDRL's
+``algo.policy_delay``), each algorithm's own Q estimate for the value-bias metric."""
 import importlib.util
 from pathlib import Path
 
@@ -53,6 +53,35 @@ def same(a, b) -> bool:
 
 def max_difference(a, b) -> float:
     return max((x - y).abs().max().item() for x, y in zip(a.values(True, True), b.values(True, True)))
+
+
+def test_vdrl_critic_only_step_trains_the_critics_alone_without_the_actor_chain(monkeypatch):
+    cfg, env, _, loss, updater = build("vdrl")
+    batch = env.rollout(64, break_when_any_done=False).reshape(-1)
+    optimizers = make_optimizers(cfg, loss)
+    make_update = recipe_module().make_update
+    calls = []
+    actor_loss = loss.actor_loss
+    monkeypatch.setattr(loss, "actor_loss", lambda td: (calls.append(1), actor_loss(td))[1])
+    make_update(loss, optimizers, updater, actor_step=True)(batch)  # the first targets also set the target statistics
+    calls.clear()
+
+    actor0, critic0, alpha0 = snapshot(loss.actor_network_params), snapshot(loss.value_network_params), loss.log_alpha.item()
+    targets0 = [snapshot(p) for p in (loss.target_actor_network_params, loss.target_value_network_params,
+                                      loss.target_return_normalizer_params)]
+    assert make_update(loss, optimizers, updater, actor_step=False)(batch) is None
+    assert calls == []  # no reverse chain through the actor's action
+    assert same(loss.actor_network_params, actor0) and loss.log_alpha.item() == alpha0
+    assert not same(loss.value_network_params, critic0)
+    assert all(same(p, p0) for p, p0 in zip((loss.target_actor_network_params, loss.target_value_network_params,
+                                             loss.target_return_normalizer_params), targets0))
+
+    out = make_update(loss, optimizers, updater, actor_step=True)(batch)
+    assert calls == [1] and "loss_actor" in out.keys()
+    assert not same(loss.actor_network_params, actor0) and loss.log_alpha.item() != alpha0
+    tau = cfg.optim.tau
+    expected = targets0[1] + tau * (loss.value_network_params.detach() - targets0[1])
+    assert max_difference(loss.target_value_network_params, expected) < 1e-6
 
 
 def test_td3_critic_only_step_leaves_actor_and_targets_then_actor_step_moves_them_by_tau():

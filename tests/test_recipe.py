@@ -218,3 +218,16 @@ def test_a_resumed_runs_logger_purges_what_the_crashed_run_logged_after_its_chec
     accumulator.Reload()
     logged = [(e.step, e.value) for e in accumulator.Scalars("eval/return_mean")]
     assert logged == [(100, 1.0), (200, 1.0), (300, 2.0), (400, 2.0)]
+
+
+def test_vdrl_with_a_policy_delay_logs_the_actor_steps_metrics(tmp_path):
+    """algo.policy_delay=2: critic-only steps return no metrics (VDRL computes its critics' loss alone); the batch's
+    metrics come from the actor steps, and the run finishes with its checkpoint."""
+    args = [*[a for a in TINY if not a.startswith(("collector.total_frames", "eval.interval"))], "collector.total_frames=200",
+            "eval.interval=200", "algo.policy_delay=2", f"hydra.run.dir={tmp_path / 'run'}"]
+    result = run_recipe(args, tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    logged = scalars(tmp_path / "run")
+    for tag in ("train/loss_value", "train/loss_actor", "train/alpha", "train/entropy"):
+        assert tag in logged and all(math.isfinite(value) for _, value in logged[tag]), tag
+    assert "policy_delay: 2" in (tmp_path / "run" / "config.yaml").read_text()

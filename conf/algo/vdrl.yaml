@@ -6,3 +6,4 @@ coupling: shared       # ours: the critics' samples share their chain noise (ind
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
 entropy: true          # ours (DSAC-T): SAC entropy term, automatic temperature, target entropy -|A|
 alpha_init: 1.0        # ours
+policy_delay: 1        # paper (Algorithm 1): actor, temperature and targets every critic update; DSAC-T uses 2
