@@ -50,6 +50,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         ("algo.policy_delay=0", "algo.policy_delay"),
+        ("algo.target_samples=0", "algo.target_samples"),
         pytest.param("device=cuda", "device", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")),
         ("device=tpu", "device"),
         ("network.critic_activation=swish2", "network.critic_activation"),

@@ -151,3 +151,31 @@ def test_shared_noise_gives_each_member_its_own_exact_draw():
     assert not torch.allclose(shared[0], shared[1])
     with pytest.raises(ValueError, match="'paired'.*shared.*independent"):
         ensemble_sample(critics[0], params, obs, act, coupling="paired")
+
+
+def test_target_samples_average_each_critics_draws_before_the_selection(setup):
+    # The mean of K draws per target critic, then eq. 11's min: on the same networks the target keeps its mean,
+    # its noise across calls falls by ~sqrt(K), and with K draws it is exactly the min over critics of their K-means.
+    critics, params, actor = setup
+    data = make_batch(64)
+
+    def target(num_samples, seed):
+        torch.manual_seed(seed)
+        module = SampleSelectionTarget(actor, critics[0], selection="mean", num_samples=num_samples)
+        return module(data.clone(), value_params=params)["value_target"]
+
+    one = torch.stack([target(1, seed) for seed in range(40)])
+    many = torch.stack([target(16, seed) for seed in range(40)])
+    assert many.std(0).mean() < 0.4 * one.std(0).mean()  # 1 / sqrt(16) = 0.25 expected
+    standard_error = one.std(0) / 40**0.5  # per element, of the 40-call mean of single draws
+    assert ((many.mean(0) - one.mean(0)).abs() < 4 * standard_error).all()
+
+    torch.manual_seed(5)
+    module = SampleSelectionTarget(actor, critics[0], selection="min", num_samples=4)
+    got = module(data.clone(), value_params=params)["value_target"]
+    torch.manual_seed(5)
+    next_action = actor(data["next"].clone())["action"]
+    samples = ensemble_sample(critics[0], params, data["next", "observation"], next_action, 4, target=True, coupling="shared")
+    torch.testing.assert_close(got, data["next", "reward"] + 0.99 * samples.mean(1).min(0).values)
+    with pytest.raises(ValueError, match="num_samples"):
+        SampleSelectionTarget(actor, critics[0], num_samples=0)

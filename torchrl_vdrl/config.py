@@ -85,8 +85,9 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, "algo.coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
         _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
         _check(cfg, "algo.entropy", lambda v: isinstance(v, bool), "true or false")
-        if "policy_delay" in cfg.algo:  # absent from runs saved before the key existed: they resume with 1
-            _check(cfg, "algo.policy_delay", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+        for key in ("policy_delay", "target_samples"):
+            if key in cfg.algo:  # absent from runs saved before the key existed: they resume with 1
+                _check(cfg, f"algo.{key}", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     if cfg.algo.name == "td3":  # the one algorithm without an entropy temperature
         for key in ("algo.policy_noise", "algo.noise_clip", "algo.exploration_sigma"):
             _check(cfg, key, lambda v: _number(v) and v >= 0, "a number >= 0")

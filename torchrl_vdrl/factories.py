@@ -199,6 +199,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         selection=algo.selection,
         coupling=algo.coupling,
         num_samples=algo.num_samples,
+        target_samples=algo.get("target_samples", 1),  # absent from runs saved before the key existed
         entropy=algo.entropy,
         alpha_init=algo.alpha_init,
         gamma=cfg.optim.gamma,

@@ -96,6 +96,8 @@ class VDRLLoss(LossModule):
         coupling: ``"shared"``: the N critics sample from the same chain noise, in the target, the actor
             loss and ``q_estimate`` (see above); ``"independent"``: separate noise per critic.
         num_samples: K, return samples per critic in the actor loss.
+        target_samples: draws per target critic averaged into its Z_i(s', a') before eq. 11's selection (1: the
+            paper's single sample; see :class:`SampleSelectionTarget`).
         entropy: whether to add SAC's entropy term with automatic temperature (see above); needs an actor
             with a distribution (``get_dist``), else ``ValueError``.
         alpha_init: initial temperature.
@@ -174,6 +176,7 @@ class VDRLLoss(LossModule):
         selection: str = "min",
         coupling: str = "shared",
         num_samples: int = 1,
+        target_samples: int = 1,
         entropy: bool = True,
         alpha_init: float = 1.0,
         target_entropy: float | str = "auto",
@@ -224,7 +227,8 @@ class VDRLLoss(LossModule):
             self.register_buffer("target_entropy", torch.tensor(float(target_entropy)))
             self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
         self.__dict__["sample_selection"] = SampleSelectionTarget(
-            actor_network, critic, selection=selection, coupling=coupling, value_estimator=self.value_estimator,
+            actor_network, critic, selection=selection, coupling=coupling, num_samples=target_samples,
+            value_estimator=self.value_estimator,
             **self._target_keys()
         )
 

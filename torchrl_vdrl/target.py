@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives.value import TD0Estimator, ValueEstimatorBase
 
+from ._checks import check_count
 from .critic import DiffusionCritic
 from .ensemble import check_coupling, ensemble_sample
 from .policy import sample_action
@@ -42,6 +43,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
             so that the minimum selects against their disagreement, not against the return's spread;
             ``"independent"``: separate noise per critic. The paper does not say which; see
             ``torchrl_vdrl.ensemble`` for why it matters.
+        num_samples: K, the draws of each target critic whose mean stands for its Z_i(s', a') (1, eq. 11: one
+            sample each). K > 1 is ours, an ablation: the target's noise from the critics' own spread falls as
+            1 / sqrt(K), and with it the distribution the critic learns narrows toward the reward's randomness.
         value_estimator: the TorchRL estimator that discounts; defaults to TD(0) with gamma = 0.99.
         action_key, value_key, value_target_key: tensordict keys. ``value_key`` is where the
             selected next-state value is handed to the estimator.
@@ -68,6 +72,7 @@ class SampleSelectionTarget(TensorDictModuleBase):
         *,
         selection: str = "min",
         coupling: str = "shared",
+        num_samples: int = 1,
         value_estimator: ValueEstimatorBase | None = None,
         action_key: NestedKey = "action",
         value_key: NestedKey = "state_value",
@@ -81,6 +86,8 @@ class SampleSelectionTarget(TensorDictModuleBase):
         self.selection = selection
         check_coupling(coupling)
         self.coupling = coupling
+        check_count("num_samples", num_samples)
+        self.num_samples = num_samples
         self.actor_network = actor_network
         self.value_network = value_network
         self.value_estimator = value_estimator if value_estimator is not None else TD0Estimator(gamma=0.99, value_network=None)
@@ -132,9 +139,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
             next_action, next_log_prob = sample_action(self.actor_network, next_td, self.action_key, with_log_prob=alpha is not None)
         next_observation = tensordict.get(("next", self.value_network.in_keys[0]))
         next_samples = ensemble_sample(
-            self.value_network, value_params, next_observation, next_action, target=self.target_statistics,
-            coupling=self.coupling, randomness=randomness,
-        )[:, 0]
+            self.value_network, value_params, next_observation, next_action, self.num_samples,
+            target=self.target_statistics, coupling=self.coupling, randomness=randomness,
+        ).mean(1)  # [N, *batch, 1]: one draw per critic (eq. 11), or the mean of num_samples
         next_value = self.select(next_samples)  # Eq. 11: sample selection
         if alpha is not None:
             next_value = next_value - alpha * next_log_prob.unsqueeze(-1)

@@ -4,6 +4,7 @@ num_value_nets: 2      # paper: double value diffusion
 selection: min         # paper: eq. 11 sample selection (mean | independent for ablations)
 coupling: shared       # ours: the critics' samples share their chain noise (independent: separate draws)
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
+target_samples: 1      # paper: one sample per target critic in eq. 11 (K > 1: their mean, an ablation)
 entropy: true          # ours (DSAC-T): SAC entropy term, automatic temperature, target entropy -|A|
 alpha_init: 1.0        # ours
 policy_delay: 1        # paper (Algorithm 1): actor, temperature and targets every critic update; DSAC-T uses 2

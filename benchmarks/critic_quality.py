@@ -1,0 +1,160 @@
+"""How well a training run's own critic knows its own policy's Q, checked against Monte-Carlo returns (InvertedPendulum).
+
+    python benchmarks/critic_quality.py outputs/InvertedPendulum/vdrl/seed0_<time> 2000 6000
+    python benchmarks/critic_quality.py <run dir> 6000 --local 0.5 --actions 5 --rollouts 8
+
+For each checkpoint: states from its replay buffer (the last 1 000 transitions: the latest policy's), a grid of
+actions at each (``--local d``: the policy's mean action +- d, else the whole action range), and the *soft* Q of the
+checkpoint's own stochastic policy at every (state, action) from Monte-Carlo rollouts (the state is set through
+``qpos, qvel = observation``, which holds for InvertedPendulum; rollouts share their random numbers across a state's
+actions, so differences between actions are sharp). The critic is asked through the recipe's own Q estimate (VDRL:
+min over critics of the mean of ``eval.q_samples`` samples; SAC, TD3: the min of the twins), and compared:
+
+- ``bias``: mean of Q_est - Q_MC; ``true_spread``: the std of the Monte-Carlo returns, the width of the true return
+  distribution; VDRL adds ``spread``, the std of its return samples;
+- ``rank_corr``: within each state, the correlation of Q_est and Q_MC across the actions (1: the critic ranks the
+  actions right), averaged over states; ``profile_slope``: the least-squares slope of Q_est's action profile on Q_MC's
+  (1: the right amplitude); ``end_sign``: how often the critic gets the sign of Q(a_last) - Q(a_first) right;
+- ``greedy_regret``: Q_MC of the best action minus Q_MC of the action the critic rates best;
+- ``state_corr``, ``state_slope``: the same across states, of the mean over the actions.
+
+Writes ``<run dir>/critic_quality.json`` and prints one row per checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchrl_vdrl.checkpoint import checkpoint_dir, load_checkpoint  # noqa: E402
+from torchrl_vdrl.ensemble import ensemble_sample  # noqa: E402
+from torchrl_vdrl.factories import (  # noqa: E402
+    make_actor,
+    make_critic,
+    make_env,
+    make_loss,
+    make_q_estimate,
+    make_replay_buffer,
+)
+from torchrl_vdrl.loss import VDRLLoss  # noqa: E402
+from torchrl_vdrl.policy import sample_action  # noqa: E402
+
+HORIZON = 600  # rollout steps: gamma^600 = 0.002 at gamma 0.99
+
+
+def monte_carlo_q(cfg, actor, params, alpha: float, observations: torch.Tensor, actions: torch.Tensor,
+                  num_actions: int, rollouts: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Soft Q of the policy (``actor`` with ``params``) and the std of its returns, per (observation, action) row."""
+    env = gym.make(cfg.env.name)
+    env.reset(seed=0)
+    nq = env.unwrapped.model.nq
+    gamma = float(cfg.optim.gamma)
+    means, stds = [], []
+    for row, (observation, action) in enumerate(zip(observations.double().numpy(), actions.numpy())):
+        returns = []
+        for rollout in range(rollouts):
+            torch.manual_seed(1000 * (row // num_actions) + rollout)  # common random numbers within a state
+            env.reset()
+            env.unwrapped.set_state(observation[:nq], observation[nq:])
+            a, discount, ret = action, 1.0, 0.0
+            for _ in range(HORIZON):
+                next_observation, reward, terminated, _, _ = env.step(a)
+                ret += discount * reward
+                if terminated:
+                    break
+                discount *= gamma
+                td = TensorDict(observation=torch.as_tensor(next_observation, dtype=torch.float32)[None], batch_size=[1])
+                with torch.no_grad(), params.to_module(actor):
+                    sampled, log_prob = sample_action(actor, td, "action", with_log_prob=True)
+                a = sampled[0].numpy()
+                ret -= discount * alpha * float(log_prob[0])  # the entropy bonus of the soft value
+            returns.append(ret)
+        means.append(np.mean(returns))
+        stds.append(np.std(returns, ddof=1) if rollouts > 1 else 0.0)
+    return torch.tensor(means, dtype=torch.float32), torch.tensor(stds, dtype=torch.float32)
+
+
+def profile_figures(estimate: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
+    """Agreement of ``estimate`` with ``truth``, both ``[states, actions]``."""
+    e, m = estimate - estimate.mean(1, keepdim=True), truth - truth.mean(1, keepdim=True)
+    state_e, state_m = estimate.mean(1) - estimate.mean(), truth.mean(1) - truth.mean()
+    picked = truth.gather(1, estimate.argmax(1, keepdim=True)).squeeze(1)
+    return {
+        "bias": (estimate - truth).mean().item(),
+        "rank_corr": ((e * m).sum(1) / (e.norm(dim=1) * m.norm(dim=1) + 1e-8)).mean().item(),
+        "profile_slope": ((e * m).sum() / (m * m).sum()).item(),
+        "end_sign": ((e[:, -1] - e[:, 0]).sign() == (m[:, -1] - m[:, 0]).sign()).float().mean().item(),
+        "greedy_regret": (truth.max(1).values - picked).mean().item(),
+        "state_corr": torch.corrcoef(torch.stack([state_e, state_m]))[0, 1].item(),
+        "state_slope": ((state_e * state_m).sum() / (state_m * state_m).sum()).item(),
+    }
+
+
+def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
+    torch.manual_seed(args.seed)
+    cpu = torch.device("cpu")
+    env = make_env(cfg, 0)
+    actor = make_actor(cfg, env, cpu)
+    loss, _ = make_loss(cfg, actor, make_critic(cfg, env, cpu))
+    buffer = make_replay_buffer(cfg, cpu)
+    loss.load_state_dict(load_checkpoint(checkpoint_dir(run_dir) / f"step_{step:012d}", buffer)["loss"])
+    alpha = float(loss.log_alpha.detach().exp()) if hasattr(loss, "log_alpha") else 0.0
+    params = loss.actor_network_params.detach()
+
+    recent = min(len(buffer), 1000)  # the buffer fills in order: its end holds the latest policy's states
+    index = len(buffer) - recent + torch.randint(0, recent, (args.states,), generator=torch.Generator().manual_seed(args.seed))
+    states = buffer[index]["observation"]
+    space = actor.spec["action"].space
+    if args.local is not None:
+        with torch.no_grad(), params.to_module(actor), set_exploration_type(ExplorationType.DETERMINISTIC):
+            mean_action = actor(TensorDict(observation=states, batch_size=[args.states]))["action"]
+        grid = (mean_action + torch.linspace(-args.local, args.local, args.actions)).clamp(space.low, space.high)
+    else:
+        grid = torch.linspace(0.9 * float(space.low), 0.9 * float(space.high), args.actions).expand(args.states, -1)
+    observations = states.repeat_interleave(args.actions, 0)
+    actions = grid.reshape(-1, 1)
+    truth, true_std = monte_carlo_q(cfg, actor, params, alpha, observations, actions, args.actions, args.rollouts)
+    with torch.no_grad():
+        estimate = make_q_estimate(cfg, loss)(observations, actions)
+    row = {"alpha": alpha, "q_mc": truth.mean().item(), "true_spread": true_std.mean().item(),
+           **profile_figures(estimate.view(args.states, -1), truth.view(args.states, -1))}
+    if isinstance(loss, VDRLLoss):
+        with torch.no_grad():
+            samples = ensemble_sample(loss.critic, loss.value_network_params, observations, actions, 16, coupling=loss.coupling)
+        row["spread"] = samples.std(1).mean().item()
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("steps", type=int, nargs="+", help="checkpoints (frames) to measure")
+    parser.add_argument("--states", type=int, default=32)
+    parser.add_argument("--actions", type=int, default=7)
+    parser.add_argument("--rollouts", type=int, default=4)
+    parser.add_argument("--local", type=float, default=None, help="actions at the policy's mean +- this")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cfg = OmegaConf.load(args.run_dir / "config.yaml")
+    results = {}
+    for step in args.steps:
+        results[step] = measure(cfg, args.run_dir, step, args)
+        print(f"{args.run_dir.name} {step}: " + ", ".join(f"{k} {v:+.3f}" for k, v in results[step].items()), flush=True)
+    (args.run_dir / "critic_quality.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
+                                                                  "results": results}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
