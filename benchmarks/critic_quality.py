@@ -16,7 +16,10 @@ min over critics of the mean of ``eval.q_samples`` samples; SAC, TD3: the min of
   actions right), averaged over states; ``profile_slope``: the least-squares slope of Q_est's action profile on Q_MC's
   (1: the right amplitude); ``end_sign``: how often the critic gets the sign of Q(a_last) - Q(a_first) right;
 - ``greedy_regret``: Q_MC of the best action minus Q_MC of the action the critic rates best;
-- ``state_corr``, ``state_slope``: the same across states, of the mean over the actions.
+- ``state_corr``, ``state_slope``: the same across states, of the mean over the actions;
+- the policy on those states: ``policy_scale`` (the Gaussian's pre-tanh scale), ``action_std`` (of its sampled
+  actions), and ``slope_mu``, the mean |dQ_est / d mu| at its sampled actions (mu the Gaussian's mean): how hard the
+  critic pushes the policy's mean, whatever the sign.
 
 Writes ``<run dir>/critic_quality.json`` and prints one row per checkpoint.
 """
@@ -33,6 +36,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import TanhNormal
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -101,6 +105,40 @@ def profile_figures(estimate: torch.Tensor, truth: torch.Tensor) -> dict[str, fl
     }
 
 
+def policy_figures(cfg, loss, actor, params, states: torch.Tensor, draws: int = 8) -> dict[str, float]:
+    """The policy's width on ``states`` and the critic's pull on its mean: mean |dQ_est / d mu| at sampled actions."""
+    with torch.no_grad(), params.to_module(actor):
+        gaussian = actor.module[0](TensorDict(observation=states, batch_size=states.shape[:1]))
+    loc, scale = gaussian["loc"].clone().requires_grad_(True), gaussian["scale"]
+    space = actor.spec["action"].space
+    q_estimate = make_q_estimate(cfg, loss) if isinstance(loss, VDRLLoss) else None
+    slopes, actions = [], []
+    for _ in range(draws):
+        action = TanhNormal(loc, scale, low=space.low, high=space.high).rsample()
+        if q_estimate is not None:  # VDRL: min over critics of the sample mean, differentiable in the action
+            samples = ensemble_sample(loss.critic, loss.value_network_params.detach(), states, action, cfg.eval.q_samples,
+                                      coupling=loss.coupling)
+            q = samples.mean(1).min(0).values.squeeze(-1)
+        else:
+            q = _twin_min(loss, states, action)
+        (grad,) = torch.autograd.grad(q.sum(), loc)
+        slopes.append(grad.abs().sum(-1))
+        actions.append(action.detach())
+    return {"policy_scale": scale.mean().item(), "action_std": torch.stack(actions).std(0).mean().item(),
+            "slope_mu": torch.stack(slopes).mean().item()}
+
+
+def _twin_min(loss, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """min over a TorchRL loss's Q networks at (s, a), differentiable in the action."""
+    net = loss.qvalue_network
+
+    def member(member_params):
+        with member_params.to_module(net, preserve_module_state=False):
+            return net.module(torch.cat([observation, action], -1))
+
+    return torch.vmap(member, randomness="different")(loss.qvalue_network_params.detach()).min(0).values.squeeze(-1)
+
+
 def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
     torch.manual_seed(args.seed)
     cpu = torch.device("cpu")
@@ -129,6 +167,7 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
         estimate = make_q_estimate(cfg, loss)(observations, actions)
     row = {"alpha": alpha, "q_mc": truth.mean().item(), "true_spread": true_std.mean().item(),
            **profile_figures(estimate.view(args.states, -1), truth.view(args.states, -1))}
+    row.update(policy_figures(cfg, loss, actor, params, states))
     if isinstance(loss, VDRLLoss):
         with torch.no_grad():
             samples = ensemble_sample(loss.critic, loss.value_network_params, observations, actions, 16, coupling=loss.coupling)
