@@ -50,6 +50,7 @@ from torchrl_vdrl.factories import (  # noqa: E402
     make_loss,
     make_q_estimate,
     make_replay_buffer,
+    q_network_values,
 )
 from torchrl_vdrl.loss import VDRLLoss  # noqa: E402
 from torchrl_vdrl.policy import sample_action  # noqa: E402
@@ -111,32 +112,20 @@ def policy_figures(cfg, loss, actor, params, states: torch.Tensor, draws: int = 
         gaussian = actor.module[0](TensorDict(observation=states, batch_size=states.shape[:1]))
     loc, scale = gaussian["loc"].clone().requires_grad_(True), gaussian["scale"]
     space = actor.spec["action"].space
-    q_estimate = make_q_estimate(cfg, loss) if isinstance(loss, VDRLLoss) else None
     slopes, actions = [], []
     for _ in range(draws):
         action = TanhNormal(loc, scale, low=space.low, high=space.high).rsample()
-        if q_estimate is not None:  # VDRL: min over critics of the sample mean, differentiable in the action
+        if isinstance(loss, VDRLLoss):  # VDRL: min over critics of the sample mean, differentiable in the action
             samples = ensemble_sample(loss.critic, loss.value_network_params.detach(), states, action, cfg.eval.q_samples,
                                       coupling=loss.coupling)
             q = samples.mean(1).min(0).values.squeeze(-1)
         else:
-            q = _twin_min(loss, states, action)
+            q = q_network_values(loss, states, action, loss.qvalue_network_params.detach()).min(0).values.squeeze(-1)
         (grad,) = torch.autograd.grad(q.sum(), loc)
         slopes.append(grad.abs().sum(-1))
         actions.append(action.detach())
     return {"policy_scale": scale.mean().item(), "action_std": torch.stack(actions).std(0).mean().item(),
             "slope_mu": torch.stack(slopes).mean().item()}
-
-
-def _twin_min(loss, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """min over a TorchRL loss's Q networks at (s, a), differentiable in the action."""
-    net = loss.qvalue_network
-
-    def member(member_params):
-        with member_params.to_module(net, preserve_module_state=False):
-            return net.module(torch.cat([observation, action], -1))
-
-    return torch.vmap(member, randomness="different")(loss.qvalue_network_params.detach()).min(0).values.squeeze(-1)
 
 
 def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:

@@ -57,6 +57,7 @@ VARIANTS = {
     "independent": {"loss": {"coupling": "independent"}},  # separate chain noise per critic
     "previous": {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}},  # before issue #10
     "anchored": {"critic": {"location_regression": 1.0}},  # eq. 10 plus the location's squared error
+    "targets8": {"loss": {"targets_per_transition": 8}},  # 8 eq. 11 targets per transition, each an eq. 10 term
 }
 # Issue #10's targets, on the final measurement, mean over seeds.
 RELATIVE_BIAS_DEFAULT, RELATIVE_BIAS_MEAN, REGRESSION_WITHIN = 0.05, 0.02, 0.02

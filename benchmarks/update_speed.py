@@ -14,9 +14,11 @@ and the mean update at ``--policy-delay`` (default 2) is derived from the two.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import statistics
 import time
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -27,6 +29,8 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def make_actor(obs_dim, act_dim, width, activation, device):
@@ -57,30 +61,19 @@ def make_sac(args, device):
     return SACLoss(actor, qnet, num_qvalue_nets=2, action_spec=None, target_entropy=-float(args.act_dim))
 
 
+def _recipe_make_update():
+    """The recipe's own ``make_update``, so that the benchmark times exactly the step that training runs."""
+    spec = importlib.util.spec_from_file_location("vdrl_recipe", ROOT / "recipes" / "vdrl.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    return recipe.make_update
+
+
 def make_update(loss, critic_only: bool = False):
-    """The recipe's update; ``critic_only``: VDRL's critic-only step of a delayed policy (no actor chain, no target)."""
-    updater = SoftUpdate(loss, tau=0.005)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
-
-    def critic_update(batch):
-        value, _ = loss.value_loss(batch)
-        optimizer.zero_grad(set_to_none=True)
-        value.backward()
-        optimizer.step()
-
-    if critic_only:
-        return critic_update
-
-    def update(batch):
-        out = loss(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        updater.step()
-        return out.detach()
-
-    return update
+    """The recipe's update with one Adam over the loss; ``critic_only``: the critic-only step of a delayed policy
+    (the critics' loss alone, no actor chain, no target update)."""
+    optimizers = {"all": torch.optim.Adam(loss.parameters(), lr=3e-4)}
+    return _recipe_make_update()(loss, optimizers, SoftUpdate(loss, tau=0.005), actor_step=not critic_only)
 
 
 def batch(args, device):

@@ -102,17 +102,16 @@ def _divergence(metrics: TensorDictBase, loss: torch.nn.Module) -> list[str]:
 def make_update(loss: LossModule, optimizers: dict[str, torch.optim.Optimizer], target_updater: SoftUpdate,
                 actor_step: bool = True) -> Callable[[TensorDictBase], TensorDictBase | None]:
     """One gradient step on a batch: every ``loss_*`` term, every optimiser, then the Polyak targets.
-    ``actor_step=False`` is a critic-only step (``algo.policy_delay`` > 1): no actor or temperature loss, no
-    target update. VDRL then computes its critics' loss alone (no reverse chain for the actor) and returns
-    ``None``; TD3's loss computes every term and returns them."""
-    critics_alone = isinstance(loss, torchrl_vdrl.VDRLLoss) and not actor_step
+    ``actor_step=False`` is a critic-only step (``algo.policy_delay`` > 1): the critics' loss alone (the loss's
+    ``value_loss``: VDRL's runs no reverse chain for the actor, TD3's no actor forward), no actor or temperature
+    loss, no target update; it returns ``None``, so that a batch's metrics come from its actor steps."""
 
     def update(batch: TensorDictBase) -> TensorDictBase | None:
-        if critics_alone:
-            out, total = None, loss.value_loss(batch)[0]
-        else:
+        if actor_step:
             out = loss(batch)
-            total = sum(v for k, v in out.items() if k.startswith("loss_") and (actor_step or k != "loss_actor"))
+            total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        else:
+            out, total = None, loss.value_loss(batch)[0]  # VDRLLoss and TD3Loss: (loss, metadata)
         for optimizer in optimizers.values():
             optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -215,7 +214,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                     with timeit("update"):
                         for i in range(num_updates):
                             out = updates[i % policy_delay == 0](replay_buffer.sample())
-                            if out is not None:  # VDRL's critic-only steps report nothing: metrics of the actor steps
+                            if out is not None:  # critic-only steps report nothing: metrics of the actor steps
                                 outputs.append(out)
                             if stop.signum is not None:
                                 break  # finish the current update, not the batch

@@ -92,7 +92,13 @@ def test_td3_critic_only_step_leaves_actor_and_targets_then_actor_step_moves_the
 
     actor0, critic0 = snapshot(loss.actor_network_params), snapshot(loss.qvalue_network_params)
     targets0 = snapshot(loss.target_actor_network_params), snapshot(loss.target_qvalue_network_params)
-    make_update(loss, optimizers, updater, actor_step=False)(batch)
+
+    def no_actor_loss(*args, **kwargs):
+        raise AssertionError("a critic-only step computed TD3's actor loss")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(loss, "actor_loss", no_actor_loss)
+        assert make_update(loss, optimizers, updater, actor_step=False)(batch) is None  # metrics: the actor steps'
     assert same(loss.actor_network_params, actor0)
     assert not same(loss.qvalue_network_params, critic0)
     assert same(loss.target_actor_network_params, targets0[0])

@@ -304,15 +304,17 @@ def _batch_with_terminals() -> TensorDict:
 def _next_actions(loss, observation, params, seed):
     """a' ~ pi(. | s') with the given actor weights, sampled (random mode), with the loss's first draws."""
     torch.manual_seed(seed)
-    td = TensorDict(observation=observation, batch_size=observation.shape[:1])
+    td = TensorDict(observation=observation, batch_size=observation.shape[:-1])
     with set_exploration_type(ExplorationType.RANDOM), params.to_module(loss.actor_network):
         td = loss.actor_network(td)
     return td["action"], td.get("action_log_prob", None)
 
 
-def _expected_targets(loss, data, seed):
-    """Eq. 11 per critic, from the *target* actor, critics and statistics: r + gamma (1 - term) (Z_i' - alpha log pi')."""
-    action, log_prob = _next_actions(loss, data["next", "observation"], loss.target_actor_network_params, seed)
+def _expected_targets(loss, data, seed, actor_params=None):
+    """Eq. 11 per critic, from the *target* actor (or ``actor_params``), critics and statistics:
+    r + gamma (1 - term) (Z_i' - alpha log pi')."""
+    actor_params = loss.target_actor_network_params if actor_params is None else actor_params
+    action, log_prob = _next_actions(loss, data["next", "observation"], actor_params, seed)
     samples = ensemble_sample(loss.critic, loss.target_value_network_params, data["next", "observation"], action,
                               target=True, coupling=loss.coupling)[:, 0]  # [N, B, 1]
     if loss.entropy:
@@ -331,6 +333,19 @@ def test_target_is_eq_11_from_the_target_networks_with_the_soft_term(entropy, se
     torch.manual_seed(3)
     _, info = loss.value_loss(data.clone())
     torch.testing.assert_close(info["target_return"], expected.squeeze(-1), rtol=1e-4, atol=1e-4)
+
+
+def test_online_target_policy_draws_the_next_action_from_the_current_policy():
+    loss = _perturbed_loss(target_policy="online")
+    data = _batch_with_terminals()
+    expected = _expected_targets(loss, data, seed=3, actor_params=loss.actor_network_params).min(0).values
+    from_target_policy = _expected_targets(loss, data, seed=3).min(0).values
+    assert not torch.allclose(expected, from_target_policy, atol=1e-2)  # the two policies differ in this loss
+    torch.manual_seed(3)
+    _, info = loss.value_loss(data.clone())
+    torch.testing.assert_close(info["target_return"], expected.squeeze(-1), rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="'behaviour'.*target.*online"):
+        VDRLLoss(make_tanh_actor(), make_critic(), target_policy="behaviour")
 
 
 def test_n_step_data_is_discounted_by_gamma_to_the_n(tmp_path):
@@ -365,6 +380,58 @@ def test_independent_selection_trains_each_critic_on_its_own_target(monkeypatch)
     assert seen["per_member"] is True and seen["target"].shape == (2, 16, 1)
     torch.testing.assert_close(seen["target"], expected, rtol=1e-4, atol=1e-4)
     assert not torch.allclose(seen["target"][0], seen["target"][1])
+
+
+@pytest.mark.parametrize("selection", ["min", "independent"])
+def test_targets_per_transition_give_each_transition_m_independent_eq_10_terms(monkeypatch, selection):
+    # M eq. 11 targets per transition, each drawn as the single target is (target actor, critics, statistics),
+    # each scored by its own eq. 10 term on the transition's (s, a); the loss is their mean.
+    m = 3
+    loss = _perturbed_loss(selection=selection, targets_per_transition=m)
+    data = _batch_with_terminals()
+    expected = _expected_targets(loss, data.expand(m, 16).clone(), seed=6)  # [N, M, B, 1]
+    if selection == "min":
+        expected = expected.min(0).values
+    seen = {}
+    real = loss_module.ensemble_denoising_loss
+
+    def spy(critic, params, observation, action, target, **kwargs):
+        out = real(critic, params, observation, action, target, **kwargs)
+        seen.update(observation=observation, action=action, target=target.clone(), terms=out.detach())
+        return out
+
+    monkeypatch.setattr(loss_module, "ensemble_denoising_loss", spy)
+    torch.manual_seed(6)
+    value, info = loss.value_loss(data.clone())
+    torch.testing.assert_close(seen["target"], expected, rtol=1e-4, atol=1e-4)
+    draws = seen["target"] if selection == "min" else seen["target"][0]
+    assert not torch.allclose(draws[0], draws[1])  # independent draws, not one target repeated
+    for name in ("observation", "action"):
+        assert seen[name].shape == (m, 16, data[name].shape[-1])
+        torch.testing.assert_close(seen[name], data[name].expand(m, *data[name].shape))
+    torch.testing.assert_close(value, seen["terms"].sum(0).mean(0).mean())
+    per_transition = expected.mean(0) if selection == "min" else expected.mean(1).mean(0)
+    torch.testing.assert_close(info["target_return"], per_transition.squeeze(-1), rtol=1e-4, atol=1e-4)
+
+
+def test_more_targets_per_transition_lower_the_loss_noise_not_its_mean():
+    def losses(m):
+        loss = _perturbed_loss(targets_per_transition=m)
+        data = _batch_with_terminals()
+        values = []
+        for seed in range(16):
+            torch.manual_seed(seed)
+            values.append(loss.value_loss(data.clone())[0].detach())
+        return torch.stack(values)
+
+    torch.manual_seed(0)
+    one = losses(1)
+    torch.manual_seed(0)  # the same networks
+    eight = losses(8)
+    assert eight.std() < 0.6 * one.std()  # 1 / sqrt(8) = 0.35 expected
+    assert (eight.mean() - one.mean()).abs() < 3 * one.std() / 16**0.5
+    with pytest.raises(ValueError, match="targets_per_transition"):
+        VDRLLoss(make_tanh_actor(), make_critic(), targets_per_transition=0)
 
 
 @pytest.mark.parametrize("entropy", [True, False])

@@ -11,7 +11,7 @@ from typing import Any
 
 from .ensemble import COUPLINGS
 from .schedule import SCHEDULE_KINDS
-from .target import SELECTION_RULES
+from .target import SELECTION_RULES, TARGET_POLICIES
 
 ALGORITHMS = ("vdrl", "sac", "td3", "tqc")
 
@@ -85,7 +85,9 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, "algo.coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
         _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
         _check(cfg, "algo.entropy", lambda v: isinstance(v, bool), "true or false")
-        for key in ("policy_delay", "target_samples"):
+        if "target_policy" in cfg.algo:
+            _check(cfg, "algo.target_policy", lambda v: v in TARGET_POLICIES, f"one of {TARGET_POLICIES}")
+        for key in ("policy_delay", "target_samples", "targets_per_transition"):
             if key in cfg.algo:  # absent from runs saved before the key existed: they resume with 1
                 _check(cfg, f"algo.{key}", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     if cfg.algo.name == "td3":  # the one algorithm without an entropy temperature

@@ -200,6 +200,8 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         coupling=algo.coupling,
         num_samples=algo.num_samples,
         target_samples=algo.get("target_samples", 1),  # absent from runs saved before the key existed
+        targets_per_transition=algo.get("targets_per_transition", 1),
+        target_policy=algo.get("target_policy", "target"),
         entropy=algo.entropy,
         alpha_init=algo.alpha_init,
         gamma=cfg.optim.gamma,
@@ -230,20 +232,29 @@ def make_q_estimate(cfg: Any, loss: LossModule):
     if isinstance(loss, VDRLLoss):
         return lambda observation, action: loss.q_estimate(observation, action, cfg.eval.q_samples)
 
+    @torch.no_grad()
     def q_networks(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        net = loss.qvalue_network
-
-        def member(params):
-            with params.to_module(net, preserve_module_state=False):
-                return net.module(torch.cat([observation, action], -1))
-
-        with torch.no_grad():
-            values = torch.vmap(member)(loss.qvalue_network_params)  # [nets, batch, outputs]
+        values = q_network_values(loss, observation, action)
         if isinstance(loss, TQCLoss):
             return values.mean((0, -1))
         return values.min(0).values.squeeze(-1)
 
     return q_networks
+
+
+def q_network_values(
+    loss: LossModule, observation: torch.Tensor, action: torch.Tensor, params: Any = None
+) -> torch.Tensor:
+    """``[nets, *batch, outputs]``: every Q network of a TorchRL SAC / TD3 / TQC loss at (s, a), with ``params``
+    (stacked, the loss's online ones by default); differentiable in the inputs and the weights."""
+    net = loss.qvalue_network
+    params = loss.qvalue_network_params if params is None else params
+
+    def member(member_params):
+        with member_params.to_module(net, preserve_module_state=False):
+            return net.module(torch.cat([observation, action], -1))
+
+    return torch.vmap(member)(params)
 
 
 def make_replay_buffer(cfg: Any, device: torch.device, scratch_dir: str | None = None) -> TensorDictReplayBuffer:

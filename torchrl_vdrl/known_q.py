@@ -37,6 +37,7 @@ from .activations import Mish
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP
 from .ensemble import ensemble_sample
+from .factories import q_network_values
 from .loss import VDRLLoss
 from .normalization import ReturnNormalizer
 from .schedule import NoiseSchedule
@@ -313,13 +314,7 @@ def make_regression_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256)) 
 
 def _twin_q(loss: TD3Loss, params: TensorDictBase, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     """``[N, *batch]``: every Q network of a TorchRL twin-Q loss at (s, a)."""
-    net = loss.qvalue_network
-
-    def member(member_params):
-        with member_params.to_module(net, preserve_module_state=False):
-            return net.module(torch.cat([observation, action], -1)).squeeze(-1)
-
-    return torch.vmap(member)(params)
+    return q_network_values(loss, observation, action, params).squeeze(-1)
 
 
 def _relative_gradient_error(q: Callable, mdp: KnownQMDP, observation: torch.Tensor, action: torch.Tensor) -> float:

@@ -20,7 +20,7 @@ from ._checks import check_count
 from .critic import DiffusionCritic
 from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_sample
 from .policy import check_entropy_actor, sample_action
-from .target import SampleSelectionTarget
+from .target import TARGET_POLICIES, SampleSelectionTarget
 
 REDUCTIONS = ("mean", "sum", "none")
 
@@ -98,6 +98,13 @@ class VDRLLoss(LossModule):
         num_samples: K, return samples per critic in the actor loss.
         target_samples: draws per target critic averaged into its Z_i(s', a') before eq. 11's selection (1: the
             paper's single sample; see :class:`SampleSelectionTarget`).
+        targets_per_transition: M, independent eq. 11 targets drawn for every transition (a', the target chains'
+            noise, and eq. 10's t and epsilon drawn anew for each), each its own eq. 10 term, averaged. 1: the
+            paper's single draw. M > 1 (ours) is the same objective -- eq. 10's expectation over the sampled
+            target, estimated with M draws instead of one -- so the critic still learns the target's distribution,
+            with less gradient noise per transition; it costs M target chains and M denoising terms per update.
+        target_policy: where eq. 11's a' comes from: ``"target"`` (Algorithm 1: the Polyak-averaged target policy)
+            or ``"online"`` (ours, an ablation: the current policy, as TorchRL's ``SACLoss`` samples it).
         entropy: whether to add SAC's entropy term with automatic temperature (see above); needs an actor
             with a distribution (``get_dist``), else ``ValueError``.
         alpha_init: initial temperature.
@@ -177,6 +184,8 @@ class VDRLLoss(LossModule):
         coupling: str = "shared",
         num_samples: int = 1,
         target_samples: int = 1,
+        targets_per_transition: int = 1,
+        target_policy: str = "target",
         entropy: bool = True,
         alpha_init: float = 1.0,
         target_entropy: float | str = "auto",
@@ -187,6 +196,9 @@ class VDRLLoss(LossModule):
         super().__init__()
         check_count("num_value_nets", num_value_nets)
         check_count("num_samples", num_samples)
+        check_count("targets_per_transition", targets_per_transition)
+        if target_policy not in TARGET_POLICIES:
+            raise ValueError(f"Unknown target_policy {target_policy!r}; allowed are {TARGET_POLICIES}.")
         if reduction not in REDUCTIONS:
             raise ValueError(f"Unknown reduction {reduction!r}; allowed reductions are {REDUCTIONS}.")
         if not alpha_init > 0:
@@ -198,6 +210,8 @@ class VDRLLoss(LossModule):
         self.coupling = coupling
         self.num_value_nets = num_value_nets
         self.num_samples = num_samples
+        self.targets_per_transition = targets_per_transition
+        self.target_policy = target_policy
         self.reduction = reduction
         self.check_finite = check_finite
         self._gamma = gamma
@@ -404,19 +418,25 @@ class VDRLLoss(LossModule):
         keys = self.tensor_keys
         # The estimator the loss holds now: make_value_estimator's, or one assigned to loss.value_estimator.
         self.sample_selection.value_estimator = self.value_estimator
+        batch_size = tensordict.batch_size
+        draws = self.targets_per_transition
         target_td = tensordict.select(*self.sample_selection.in_keys, strict=False)
+        if draws > 1:
+            # M targets per transition, a leading batch dimension: every draw of a', of the target chains and of
+            # eq. 10's (t, epsilon) below is independent across it.
+            target_td = target_td.expand(draws, *batch_size).clone()
         self.sample_selection(
             target_td,
             value_params=self.target_value_network_params,
-            actor_params=self.target_actor_network_params,
+            actor_params=self.target_actor_network_params if self.target_policy == "target" else self.actor_network_params,
             alpha=self._alpha if self.entropy else None,
             randomness=self.vmap_randomness,
         )
-        target = target_td.get(keys.value_target)
+        target = target_td.get(keys.value_target)  # [M, *batch, 1] with M draws, else [*batch, 1]
         independent = self.sample_selection.selection == "independent"
         if independent:
-            target = target.movedim(-2, 0)  # [N, *batch, 1]: one target per critic
-        valid = self._valid(tensordict, tensordict.batch_size)
+            target = target.movedim(-2, 0)  # [N, (M,) *batch, 1]: one target per critic
+        valid = self._valid(tensordict, batch_size)
         if valid is not None:
             # Masked elements (padding) neither count nor poison: zeroed before the loss (a NaN there would
             # reach the gradient through torch.where), left out of the check and of the statistics.
@@ -428,10 +448,18 @@ class VDRLLoss(LossModule):
             self.return_normalizer.update_(scored)
         observation = tensordict.get(self.critic.in_keys[0])
         action = tensordict.get(keys.action)
+        if draws > 1:
+            observation = observation.expand(draws, *observation.shape)
+            action = action.expand(draws, *action.shape)
         loss = ensemble_denoising_loss(
             self.critic, self.value_network_params, observation, action, target, per_member_targets=independent,
             randomness=self.vmap_randomness,
         ).sum(0)
+        if draws > 1:
+            # The M-sample estimate of eq. 10's expectation over the target, per transition.
+            loss = loss.mean(0)
+            target = target.mean(1 if independent else 0)
+            observation, action = observation[0], action[0]
         target_mean = target.mean(0) if independent else target
         info = {"target_return": target_mean.squeeze(-1)}
         weights = self._maybe_get_priority_weight(tensordict)

@@ -24,6 +24,7 @@ from .ensemble import check_coupling, ensemble_sample
 from .policy import sample_action
 
 SELECTION_RULES = ("min", "mean", "independent")
+TARGET_POLICIES = ("target", "online")  # where a' comes from: the Polyak target policy (Algorithm 1), or the current one
 
 
 class SampleSelectionTarget(TensorDictModuleBase):

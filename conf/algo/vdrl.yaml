@@ -5,6 +5,8 @@ selection: min         # paper: eq. 11 sample selection (mean | independent for 
 coupling: shared       # ours: the critics' samples share their chain noise (independent: separate draws)
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
 target_samples: 1      # paper: one sample per target critic in eq. 11 (K > 1: their mean, an ablation)
+targets_per_transition: 1  # paper: one eq. 11 target per transition (M > 1: M targets, each its own eq. 10 term)
+target_policy: target  # paper (Algorithm 1): a' in eq. 11 from the Polyak target policy (online: the current one)
 entropy: true          # ours (DSAC-T): SAC entropy term, automatic temperature, target entropy -|A|
 alpha_init: 1.0        # ours
 policy_delay: 1        # paper (Algorithm 1): actor, temperature and targets every critic update; DSAC-T uses 2
