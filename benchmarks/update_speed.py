@@ -14,6 +14,7 @@ and the mean update at ``--policy-delay`` (default 2) is derived from the two.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import statistics
@@ -61,8 +62,10 @@ def make_sac(args, device):
     return SACLoss(actor, qnet, num_qvalue_nets=2, action_spec=None, target_entropy=-float(args.act_dim))
 
 
+@functools.cache
 def _recipe_make_update():
-    """The recipe's own ``make_update``, so that the benchmark times exactly the step that training runs."""
+    """The recipe's own ``make_update``, so that the benchmark times exactly the step that training runs (the
+    recipe module is loaded once)."""
     spec = importlib.util.spec_from_file_location("vdrl_recipe", ROOT / "recipes" / "vdrl.py")
     recipe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(recipe)

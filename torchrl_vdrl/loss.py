@@ -448,18 +448,17 @@ class VDRLLoss(LossModule):
             self.return_normalizer.update_(scored)
         observation = tensordict.get(self.critic.in_keys[0])
         action = tensordict.get(keys.action)
-        if draws > 1:
-            observation = observation.expand(draws, *observation.shape)
-            action = action.expand(draws, *action.shape)
+        # Each of the M targets is scored on the transition's own (s, a).
+        scored_inputs = (observation, action) if draws == 1 else (observation.expand(draws, *observation.shape),
+                                                                  action.expand(draws, *action.shape))
         loss = ensemble_denoising_loss(
-            self.critic, self.value_network_params, observation, action, target, per_member_targets=independent,
+            self.critic, self.value_network_params, *scored_inputs, target, per_member_targets=independent,
             randomness=self.vmap_randomness,
         ).sum(0)
         if draws > 1:
             # The M-sample estimate of eq. 10's expectation over the target, per transition.
             loss = loss.mean(0)
             target = target.mean(1 if independent else 0)
-            observation, action = observation[0], action[0]
         target_mean = target.mean(0) if independent else target
         info = {"target_return": target_mean.squeeze(-1)}
         weights = self._maybe_get_priority_weight(tensordict)
