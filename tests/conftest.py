@@ -1,4 +1,6 @@
-from types import SimpleNamespace
+import importlib.util
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
 
 import pytest
 import torch
@@ -9,6 +11,15 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule
 
 OBS_DIM, ACT_DIM = 3, 2
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "vdrl.py"
+
+
+def load_recipe(name: str = "vdrl_recipe") -> ModuleType:
+    """A fresh module of ``recipes/vdrl.py`` (a script, not a package module): tests may monkeypatch it freely."""
+    spec = importlib.util.spec_from_file_location(name, RECIPE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture(autouse=True)

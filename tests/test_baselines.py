@@ -1,6 +1,5 @@
 """The baselines' pieces of the harness: TD3's exploration, delayed policy updates (TD3's and VDRL's
 ``algo.policy_delay``), each algorithm's own Q estimate for the value-bias metric."""
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -17,6 +16,8 @@ from torchrl_vdrl.factories import (
     make_optimizers,
     make_q_estimate,
 )
+
+from .conftest import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,13 +37,6 @@ def build(algo: str):
     return cfg, env, actor, loss, updater
 
 
-def recipe_module():
-    spec = importlib.util.spec_from_file_location("vdrl_recipe", ROOT / "recipes" / "vdrl.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def snapshot(params):
     return params.detach().clone()
 
@@ -59,7 +53,7 @@ def test_vdrl_critic_only_step_trains_the_critics_alone_without_the_actor_chain(
     cfg, env, _, loss, updater = build("vdrl")
     batch = env.rollout(64, break_when_any_done=False).reshape(-1)
     optimizers = make_optimizers(cfg, loss)
-    make_update = recipe_module().make_update
+    make_update = load_recipe().make_update
     calls = []
     actor_loss = loss.actor_loss
     monkeypatch.setattr(loss, "actor_loss", lambda td: (calls.append(1), actor_loss(td))[1])
@@ -88,7 +82,7 @@ def test_td3_critic_only_step_leaves_actor_and_targets_then_actor_step_moves_the
     cfg, env, _, loss, updater = build("td3")
     batch = env.rollout(64, break_when_any_done=False).reshape(-1)  # random actions
     optimizers = make_optimizers(cfg, loss)
-    make_update = recipe_module().make_update
+    make_update = load_recipe().make_update
 
     actor0, critic0 = snapshot(loss.actor_network_params), snapshot(loss.qvalue_network_params)
     targets0 = snapshot(loss.target_actor_network_params), snapshot(loss.target_qvalue_network_params)

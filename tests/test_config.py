@@ -53,6 +53,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("algo.target_samples=0", "algo.target_samples"),
         ("algo.targets_per_transition=0", "algo.targets_per_transition"),
         ("algo.target_policy=behaviour", "algo.target_policy"),
+        ("algo.actor_critics=critics", "algo.actor_critics"),
         pytest.param("device=cuda", "device", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")),
         ("device=tpu", "device"),
         ("network.critic_activation=swish2", "network.critic_activation"),

@@ -103,13 +103,9 @@ def test_cudagraphs_get_capturable_optimisers():
 
 
 def test_the_recipe_evaluates_on_the_training_device(monkeypatch):
-    import importlib.util
+    from .conftest import load_recipe
 
-    from .test_recipe import RECIPE
-
-    spec = importlib.util.spec_from_file_location("vdrl_recipe", RECIPE)
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = load_recipe()
     built = []
 
     class Stop(Exception):

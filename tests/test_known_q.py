@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_vdrl.known_q import MDPS, BimodalChain, LinearQuadraticMDP, PolicyEvaluation, SelfLoopChain
+from torchrl_vdrl.known_q import MDPS, LinearQuadraticMDP, PolicyEvaluation, SelfLoopChain
 
 
 @pytest.mark.parametrize("name", list(MDPS))

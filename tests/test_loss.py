@@ -434,13 +434,15 @@ def test_more_targets_per_transition_lower_the_loss_noise_not_its_mean():
         VDRLLoss(make_tanh_actor(), make_critic(), targets_per_transition=0)
 
 
-@pytest.mark.parametrize("entropy", [True, False])
-def test_actor_loss_is_eq_13_min_over_critics_of_the_mc_mean_plus_alpha_log_pi(entropy):
-    loss = _perturbed_loss(entropy=entropy, num_samples=3, reduction="none")
+@pytest.mark.parametrize("entropy, actor_critics", [(True, "online"), (False, "online"), (True, "target")])
+def test_actor_loss_is_eq_13_min_over_critics_of_the_mc_mean_plus_alpha_log_pi(entropy, actor_critics):
+    loss = _perturbed_loss(entropy=entropy, num_samples=3, reduction="none", actor_critics=actor_critics)
     data = make_batch(16)
     action, log_prob = _next_actions(loss, data["observation"], loss.actor_network_params, seed=5)
-    samples = ensemble_sample(loss.critic, loss.value_network_params, data["observation"], action, 3,
-                              coupling=loss.coupling)  # [N, K, B, 1]: online critics, online statistics
+    target = actor_critics == "target"  # the Polyak copies with the target statistics, else the online ones
+    params = loss.target_value_network_params if target else loss.value_network_params
+    samples = ensemble_sample(loss.critic, params, data["observation"], action, 3, target=target,
+                              coupling=loss.coupling)  # [N, K, B, 1]
     means = samples.mean(1).squeeze(-1)
     assert not torch.allclose(means[0], means[1])  # the min over critics matters here
     expected = -means.min(0).values + (loss.log_alpha.exp() * log_prob if entropy else 0)
@@ -448,6 +450,24 @@ def test_actor_loss_is_eq_13_min_over_critics_of_the_mc_mean_plus_alpha_log_pi(e
     actual, info = loss.actor_loss(data.clone())
     torch.testing.assert_close(actual, expected, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(info["q_estimate"], means.min(0).values, rtol=1e-4, atol=1e-4)
+
+
+def test_actor_loss_on_the_target_critics_reaches_the_actor_only():
+    loss = _perturbed_loss(actor_critics="target")
+    other = _perturbed_loss(actor_critics="online")
+    other.load_state_dict(loss.state_dict())
+    data = make_batch(16)
+    torch.manual_seed(5)
+    target_value, _ = loss.actor_loss(data.clone())
+    torch.manual_seed(5)
+    online_value, _ = other.actor_loss(data.clone())
+    assert not torch.allclose(target_value, online_value, atol=1e-3)  # the switch changes whose samples are used
+    target_value.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.actor_network_params.values(True, True)
+               if p.requires_grad)
+    assert all(p.grad is None for p in loss.value_network_params.values(True, True))
+    with pytest.raises(ValueError, match="'critics'.*online.*target"):
+        VDRLLoss(make_tanh_actor(), make_critic(), actor_critics="critics")
 
 
 def test_temperature_moves_toward_the_target_entropy():

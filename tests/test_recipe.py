@@ -1,5 +1,4 @@
 """Drives the real script, recipes/vdrl.py, through Hydra in subprocesses."""
-import importlib.util
 import math
 import os
 import signal
@@ -14,8 +13,9 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.errors import MissingConfigException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from .conftest import RECIPE, load_recipe
+
 ROOT = Path(__file__).resolve().parents[1]
-RECIPE = ROOT / "recipes" / "vdrl.py"
 TINY = [
     "env=InvertedPendulum",  # its episodes terminate: the bias metric (VDRL's q_estimate) has states to score
     "collector.total_frames=400",
@@ -34,9 +34,7 @@ TINY = [
 def run_in_process(overrides: list[str]) -> None:
     """The recipe's ``main`` in this process on the config Hydra composes from ``overrides`` (for the refusals,
     which stop before anything is built: no interpreter start, no training)."""
-    spec = importlib.util.spec_from_file_location("vdrl_recipe", RECIPE)
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = load_recipe()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides, return_hydra_config=True)
         HydraConfig.instance().set_config(cfg)
@@ -202,9 +200,7 @@ def test_a_resumed_runs_logger_purges_what_the_crashed_run_logged_after_its_chec
     """TensorBoard's own view of a crash-then-resume: the first writer logged steps 100..500 and died; the resumed
     one (checkpoint at 200) starts with purge_step 201. Read as one run, each step appears once, after 200 with
     the resumed run's values."""
-    spec = importlib.util.spec_from_file_location("vdrl_recipe_logger", RECIPE)
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = load_recipe("vdrl_recipe_logger")
     crashed = recipe._Logger("tb", str(tmp_path))
     for step in (100, 200, 300, 400, 500):
         crashed.log_scalar("eval/return_mean", 1.0, step)

@@ -1,5 +1,4 @@
 """Checkpoints, resume, signals, divergence and determinism of the real recipe."""
-import importlib.util
 import os
 import random
 import shutil
@@ -19,7 +18,8 @@ from omegaconf import OmegaConf
 from torchrl_vdrl.checkpoint import capture_state, latest_checkpoint, load_checkpoint, restore_state, save_checkpoint
 from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss, make_optimizers, make_replay_buffer
 
-from .test_recipe import RECIPE, ROOT, TINY, only_run_dir, run_in_process, run_recipe, scalars
+from .conftest import load_recipe
+from .test_recipe import ROOT, TINY, only_run_dir, run_in_process, run_recipe, scalars
 
 CONF = str(ROOT / "conf")
 
@@ -166,9 +166,7 @@ def test_a_run_written_before_a_config_key_existed_resumes_with_its_default(tiny
     saved = OmegaConf.load(run_dir / "config.yaml")
     del saved.diffusion["location_regression"]
     OmegaConf.save(saved, run_dir / "config.yaml")
-    spec = importlib.util.spec_from_file_location("vdrl_recipe", RECIPE)
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = load_recipe()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=[f"resume={run_dir}"], return_hydra_config=True)
         HydraConfig.instance().set_config(cfg)

@@ -10,6 +10,7 @@ from numbers import Number
 from typing import Any
 
 from .ensemble import COUPLINGS
+from .loss import ACTOR_CRITICS
 from .schedule import SCHEDULE_KINDS
 from .target import SELECTION_RULES, TARGET_POLICIES
 
@@ -87,6 +88,8 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, "algo.entropy", lambda v: isinstance(v, bool), "true or false")
         if "target_policy" in cfg.algo:
             _check(cfg, "algo.target_policy", lambda v: v in TARGET_POLICIES, f"one of {TARGET_POLICIES}")
+        if "actor_critics" in cfg.algo:
+            _check(cfg, "algo.actor_critics", lambda v: v in ACTOR_CRITICS, f"one of {ACTOR_CRITICS}")
         for key in ("policy_delay", "target_samples", "targets_per_transition"):
             if key in cfg.algo:  # absent from runs saved before the key existed: they resume with 1
                 _check(cfg, f"algo.{key}", lambda v: _integer(v) and v >= 1, "an integer >= 1")

@@ -202,6 +202,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         target_samples=algo.get("target_samples", 1),  # absent from runs saved before the key existed
         targets_per_transition=algo.get("targets_per_transition", 1),
         target_policy=algo.get("target_policy", "target"),
+        actor_critics=algo.get("actor_critics", "online"),
         entropy=algo.entropy,
         alpha_init=algo.alpha_init,
         gamma=cfg.optim.gamma,

@@ -23,6 +23,7 @@ from .policy import check_entropy_actor, sample_action
 from .target import TARGET_POLICIES, SampleSelectionTarget
 
 REDUCTIONS = ("mean", "sum", "none")
+ACTOR_CRITICS = ("online", "target")  # whose return samples eq. 13 differentiates: the critics, or their Polyak targets
 
 
 def _reset_parameters(module: nn.Module) -> None:
@@ -105,6 +106,10 @@ class VDRLLoss(LossModule):
             with less gradient noise per transition; it costs M target chains and M denoising terms per update.
         target_policy: where eq. 11's a' comes from: ``"target"`` (Algorithm 1: the Polyak-averaged target policy)
             or ``"online"`` (ours, an ablation: the current policy, as TorchRL's ``SACLoss`` samples it).
+        actor_critics: whose samples eq. 13 differentiates: ``"online"`` (the critics being trained, as SAC and DSAC-T
+            do) or ``"target"`` (an ablation: their Polyak-averaged copies, de-normalised with the target statistics;
+            eq. 13 as printed writes the expectation under Z_theta-bar_i, with eq. 12's variable Z(s', a'), so the bar
+            may be carried over from eq. 12). Either way no gradient reaches a critic.
         entropy: whether to add SAC's entropy term with automatic temperature (see above); needs an actor
             with a distribution (``get_dist``), else ``ValueError``.
         alpha_init: initial temperature.
@@ -186,6 +191,7 @@ class VDRLLoss(LossModule):
         target_samples: int = 1,
         targets_per_transition: int = 1,
         target_policy: str = "target",
+        actor_critics: str = "online",
         entropy: bool = True,
         alpha_init: float = 1.0,
         target_entropy: float | str = "auto",
@@ -199,6 +205,8 @@ class VDRLLoss(LossModule):
         check_count("targets_per_transition", targets_per_transition)
         if target_policy not in TARGET_POLICIES:
             raise ValueError(f"Unknown target_policy {target_policy!r}; allowed are {TARGET_POLICIES}.")
+        if actor_critics not in ACTOR_CRITICS:
+            raise ValueError(f"Unknown actor_critics {actor_critics!r}; allowed are {ACTOR_CRITICS}.")
         if reduction not in REDUCTIONS:
             raise ValueError(f"Unknown reduction {reduction!r}; allowed reductions are {REDUCTIONS}.")
         if not alpha_init > 0:
@@ -212,6 +220,7 @@ class VDRLLoss(LossModule):
         self.num_samples = num_samples
         self.targets_per_transition = targets_per_transition
         self.target_policy = target_policy
+        self.actor_critics = actor_critics
         self.reduction = reduction
         self.check_finite = check_finite
         self._gamma = gamma
@@ -483,8 +492,10 @@ class VDRLLoss(LossModule):
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             action, log_prob = sample_action(self.actor_network, actor_td, keys.action, with_log_prob=self.entropy)
         observation = tensordict.get(self.critic.in_keys[0])
+        target = self.actor_critics == "target"
+        params = self.target_value_network_params if target else self.value_network_params
         samples = ensemble_sample(
-            self.critic, self.value_network_params.detach(), observation, action, self.num_samples, coupling=self.coupling,
+            self.critic, params.detach(), observation, action, self.num_samples, target=target, coupling=self.coupling,
             randomness=self.vmap_randomness,
         )
         q_estimate = samples.mean(1).min(0).values.squeeze(-1)  # Eq. 13: min over critics of the MC mean
