@@ -6,7 +6,7 @@ import torch
 
 from torchrl_vdrl import DiffusionCritic, VDRLLoss
 
-from .conftest import make_batch, make_critic, make_tanh_actor
+from .conftest import load_recipe, make_batch, make_critic, make_tanh_actor
 
 
 def _loss(**kwargs) -> VDRLLoss:
@@ -103,8 +103,6 @@ def test_cudagraphs_get_capturable_optimisers():
 
 
 def test_the_recipe_evaluates_on_the_training_device(monkeypatch):
-    from .conftest import load_recipe
-
     recipe = load_recipe()
     built = []
 
