@@ -9,7 +9,9 @@ actor, batch 256; VDRL uses T diffusion steps, Mish critics and GeLU actor (the 
 recipe). Prints medians, the ratios VDRL / SAC, the multiply-add count of each update, the GFLOP/s reached,
 the GFLOP/s of a plain batched 256x256 matmul in the same run, and the latency of one action. VDRL's
 critic-only step (its critics' loss alone, what ``algo.policy_delay`` = k runs k - 1 times out of k) is timed too,
-and the mean update at ``--policy-delay`` (default 2) is derived from the two.
+and the mean update at ``--policy-delay`` (default 2) is derived from the two. The eager VDRL update is also timed
+with eq. 13's reverse chain differentiated by autograd (``vdrl_autograd_chain``), the path before the hand-written
+backward of ``torchrl_vdrl/chain_gradient.py``. Issue #12's targets are printed beside the figures.
 """
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
+from torchrl_vdrl.chain_gradient import autograd_reverse_chain
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -77,6 +80,14 @@ def make_update(loss, critic_only: bool = False):
     (the critics' loss alone, no actor chain, no target update)."""
     optimizers = {"all": torch.optim.Adam(loss.parameters(), lr=3e-4)}
     return _recipe_make_update()(loss, optimizers, SoftUpdate(loss, tau=0.005), actor_step=not critic_only)
+
+
+def _with_autograd_chain(update):
+    def run(data):
+        with autograd_reverse_chain():
+            return update(data)
+
+    return run
 
 
 def batch(args, device):
@@ -182,11 +193,13 @@ def main():
     results = {"device": str(device), "args": vars(args)}
     if device.type == "cuda":
         results["device_name"] = torch.cuda.get_device_name()
-    for name, factory, critic_only in (("vdrl", make_vdrl, False), ("vdrl_critic_only", make_vdrl, True),
-                                       ("sac", make_sac, False)):
-        for mode in modes:
+    for name, factory, critic_only in (("vdrl", make_vdrl, False), ("vdrl_autograd_chain", make_vdrl, False),
+                                       ("vdrl_critic_only", make_vdrl, True), ("sac", make_sac, False)):
+        for mode in modes if name != "vdrl_autograd_chain" else ["eager"]:
             loss = factory(args, device)
             update = make_update(loss, critic_only)
+            if name == "vdrl_autograd_chain":
+                update = _with_autograd_chain(update)
             if mode == "compile":
                 update = torch.compile(update)
                 start = time.perf_counter()
@@ -194,7 +207,7 @@ def main():
                 results[f"{name}_{mode}_compile_s"] = time.perf_counter() - start
             results[f"{name}_{mode}_ms"] = median_ms(lambda: update(data), args.repeats, 3, device)
             print(f"{name:5s} {mode:8s} {results[f'{name}_{mode}_ms']:8.2f} ms / update", flush=True)
-        if not critic_only:
+        if name in ("vdrl", "sac"):
             results[f"{name}_inference_ms"] = inference_ms(factory(args, device), args, device)
     results["vdrl_gflop"] = vdrl_flops(args) / 1e9
     results["sac_gflop"] = sac_flops(args) / 1e9
@@ -205,19 +218,24 @@ def main():
         delayed = (results[f"vdrl_{mode}_ms"] + (k - 1) * results[f"vdrl_critic_only_{mode}_ms"]) / k
         results[f"vdrl_policy_delay{k}_{mode}_ms"] = delayed
         label = "eager" if mode == "eager" else "compiled"
-        rows += [(f"update, {label} (ms)", results[f"vdrl_{mode}_ms"], results[f"sac_{mode}_ms"]),
-                 (f"mean update, policy_delay={k}, {label}", delayed, results[f"sac_{mode}_ms"])]
-    rows.append(("GFLOP per update", results["vdrl_gflop"], results["sac_gflop"]))
-    rows.append(("actor inference, 1 obs (ms)", results["vdrl_inference_ms"], results["sac_inference_ms"]))
-    print(f"\n| {'figure':38s} | {'VDRL':>9s} | {'SAC':>9s} | {'VDRL / SAC':>10s} |")
-    print(f"|{'-' * 40}|{'-' * 11}|{'-' * 11}|{'-' * 12}|")
-    for label, v, s in rows:
-        print(f"| {label:38s} | {v:9.3f} | {s:9.3f} | {v / s:10.2f} |")
+        rows += [(f"update, {label} (ms)", results[f"vdrl_{mode}_ms"], results[f"sac_{mode}_ms"], "<= 3.0"),
+                 (f"mean update, policy_delay={k}, {label}", delayed, results[f"sac_{mode}_ms"], "")]
+        if mode == "eager":
+            rows.append(("update, eager, chain through autograd", results["vdrl_autograd_chain_eager_ms"],
+                         results["sac_eager_ms"], ""))
+    rows.append(("GFLOP per update", results["vdrl_gflop"], results["sac_gflop"], ""))
+    rows.append(("actor inference, 1 obs (ms)", results["vdrl_inference_ms"], results["sac_inference_ms"], ""))
+    print(f"\n| {'figure':38s} | {'VDRL':>9s} | {'SAC':>9s} | {'VDRL / SAC':>10s} | target (#12) |")
+    print(f"|{'-' * 40}|{'-' * 11}|{'-' * 11}|{'-' * 12}|{'-' * 14}|")
+    for label, v, s, target in rows:
+        print(f"| {label:38s} | {v:9.3f} | {s:9.3f} | {v / s:10.2f} | {target:12s} |")
     for mode in modes:
         gflops = results["vdrl_gflop"] / (results[f"vdrl_{mode}_ms"] * 1e-3)
         results[f"vdrl_{mode}_gflops"] = gflops
         print(f"VDRL {mode}: {gflops:.1f} GFLOP/s = {gflops / results['matmul_gflops']:.2f} of a batched 256x256 "
-              f"matmul ({results['matmul_gflops']:.1f} GFLOP/s, same run)")
+              f"matmul ({results['matmul_gflops']:.1f} GFLOP/s, same run; target >= 0.5)")
+    hand, autograd = results["vdrl_eager_ms"], results["vdrl_autograd_chain_eager_ms"]
+    print(f"eq. 13's chain by hand: {hand:.2f} ms against {autograd:.2f} ms through autograd ({autograd / hand:.2f}x)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -11,7 +11,8 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule
 
 OBS_DIM, ACT_DIM = 3, 2
-RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "vdrl.py"
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "vdrl.py"
 
 
 def load_recipe(name: str = "vdrl_recipe") -> ModuleType:

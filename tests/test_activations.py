@@ -1,7 +1,7 @@
 import torch
 import torch.nn.functional as F
 
-from torchrl_vdrl.activations import Mish, mish
+from torchrl_vdrl.activations import Mish, mish, mish_and_derivative
 
 
 def test_values_match_f_mish_over_a_wide_range():
@@ -27,3 +27,21 @@ def test_gradcheck_in_double():
 def test_under_vmap_falls_back_to_reference():
     x = torch.randn(3, 7)
     torch.testing.assert_close(torch.vmap(mish)(x), F.mish(x))
+
+
+def test_forward_only_kernel_equals_the_differentiable_one_bitwise():
+    """Without a gradient mish runs a value-only kernel (the target's chain); it must not change a single bit, or the
+    online and target critics of equal weights would sample different returns from the same noise."""
+    x = torch.randn(1000) * 8
+    with_graph = mish(x.clone().requires_grad_()).detach()
+    assert torch.equal(mish(x), with_graph)
+
+
+def test_value_and_derivative_match_autograd_of_f_mish():
+    x = (torch.randn(3, 500) * 6).requires_grad_()
+    value, derivative = mish_and_derivative(x)
+    assert not value.requires_grad and not derivative.requires_grad
+    reference = F.mish(x)
+    (grad,) = torch.autograd.grad(reference.sum(), x)
+    torch.testing.assert_close(value, reference.detach(), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(derivative, grad, rtol=1e-5, atol=1e-6)

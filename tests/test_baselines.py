@@ -1,6 +1,5 @@
 """The baselines' pieces of the harness: TD3's exploration, delayed policy updates (TD3's and VDRL's
 ``algo.policy_delay``), each algorithm's own Q estimate for the value-bias metric."""
-from pathlib import Path
 
 import pytest
 import torch
@@ -17,9 +16,8 @@ from torchrl_vdrl.factories import (
     make_q_estimate,
 )
 
-from .conftest import load_recipe
+from .conftest import ROOT, load_recipe
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def config(algo: str):

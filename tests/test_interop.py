@@ -6,7 +6,7 @@ import torch
 
 from torchrl_vdrl import DiffusionCritic, VDRLLoss
 
-from .conftest import load_recipe, make_batch, make_critic, make_tanh_actor
+from .conftest import ROOT, load_recipe, make_batch, make_critic, make_tanh_actor
 
 
 def _loss(**kwargs) -> VDRLLoss:
@@ -74,7 +74,7 @@ def test_get_critic_returns_a_standalone_critic_with_the_trained_weights():
 def _config(overrides):
     from hydra import compose, initialize_config_dir
 
-    from .test_recipe import ROOT, TINY
+    from .test_recipe import TINY
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         return compose(config_name="config", overrides=[*TINY, *overrides])

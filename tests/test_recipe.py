@@ -13,9 +13,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.errors import MissingConfigException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from .conftest import RECIPE, load_recipe
+from .conftest import RECIPE, ROOT, load_recipe
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = [
     "env=InvertedPendulum",  # its episodes terminate: the bias metric (VDRL's q_estimate) has states to score
     "collector.total_frames=400",

@@ -19,7 +19,8 @@ from torchrl_vdrl.checkpoint import capture_state, latest_checkpoint, load_check
 from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss, make_optimizers, make_replay_buffer
 
 from .conftest import load_recipe
-from .test_recipe import ROOT, TINY, only_run_dir, run_in_process, run_recipe, scalars
+from .conftest import ROOT
+from .test_recipe import TINY, only_run_dir, run_in_process, run_recipe, scalars
 
 CONF = str(ROOT / "conf")
 

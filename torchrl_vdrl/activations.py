@@ -11,7 +11,9 @@ For x > 20, tanh(softplus(x)) = 1 to float precision (and n^2 would overflow flo
 is clamped at 20 inside the exponential. The values equal ``F.mish`` to float rounding.
 
 Forward and backward are each one ``torch.compile``d elementwise kernel (fwd + bwd 0.16 ms on the
-same tensor), compiled on first use; where compilation is unavailable they run as eager tensor ops
+same tensor), compiled on first use; without a gradient (the target's chain) a forward-only kernel writes
+the value alone, and ``mish_and_derivative`` returns value and derivative for the reverse chain's backward
+written by hand (``chain_gradient.py``); where compilation is unavailable they run as eager tensor ops
 (0.3 ms). Inside ``torch.vmap`` and inside a whole-graph ``torch.compile`` the reference ``F.mish`` is
 used: there the surrounding transform handles it.
 """
@@ -38,6 +40,17 @@ def _backward(grad_output: torch.Tensor, x: torch.Tensor, n: torch.Tensor, t: to
     return grad_output * torch.addcmul(t, x * (1 - t * t), n / (1 + n))
 
 
+def _value(x: torch.Tensor) -> torch.Tensor:
+    n = torch.exp(x.clamp(max=_CLAMP))
+    m = n * (n + 2)
+    return x * (m / (m + 2))  # as _forward computes it, to the bit
+
+
+def _value_and_derivative(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    y, n, t = _forward(x)
+    return y, torch.addcmul(t, x * (1 - t * t), n / (1 + n))
+
+
 class _Kernels:
     """The two kernels, compiled on first use for flat tensors of any length (one dynamic-shape kernel
     each, no recompilation per shape). A compiler failure falls back to the eager formulas for the rest
@@ -45,6 +58,8 @@ class _Kernels:
 
     forward = staticmethod(torch.compile(_forward, dynamic=True))
     backward = staticmethod(torch.compile(_backward, dynamic=True))
+    value = staticmethod(torch.compile(_value, dynamic=True))
+    value_and_derivative = staticmethod(torch.compile(_value_and_derivative, dynamic=True))
 
     @classmethod
     def call(cls, name: str, *args: torch.Tensor):
@@ -53,6 +68,7 @@ class _Kernels:
         except Exception as error:  # noqa: BLE001 - any compiler failure means: run eagerly
             warnings.warn(f"torchrl_vdrl: Mish kernels could not be compiled ({error!r}); running them eagerly.")
             cls.forward, cls.backward = staticmethod(_forward), staticmethod(_backward)
+            cls.value, cls.value_and_derivative = staticmethod(_value), staticmethod(_value_and_derivative)
             return getattr(cls, name)(*args)
 
 
@@ -77,7 +93,17 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     """x * tanh(softplus(x)), forward and backward each one fused kernel."""
     if _transformed():
         return F.mish(x)
+    if not (torch.is_grad_enabled() and x.requires_grad):
+        # Forward only (the target's chain, evaluation): one output written instead of three kept for a backward.
+        return _Kernels.call("value", x.reshape(-1)).view(x.shape)
     return _MishFunction.apply(x)
+
+
+def mish_and_derivative(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mish and its derivative at ``x``, one fused kernel, no autograd graph: for a backward written by hand
+    (``torchrl_vdrl.chain_gradient``)."""
+    y, derivative = _Kernels.call("value_and_derivative", x.detach().reshape(-1))
+    return y.view(x.shape), derivative.view(x.shape)
 
 
 class Mish(nn.Module):

@@ -29,6 +29,7 @@ import torch
 from tensordict import TensorDictBase
 
 from ._checks import check_count
+from .chain_gradient import chain_by_hand
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP
 
@@ -150,7 +151,14 @@ def ensemble_sample(
     flat_noise = noise.reshape(n, critic.num_steps, num_samples, -1, 1).transpose(0, 1)  # [T, N, K, B, 1]
     condition = stacked.condition(flat_observation, flat_action)
     location = stacked.location(flat_observation, flat_action)
-    samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target, location=location)
+    chain = chain_by_hand(
+        critic.denoiser.body, params, condition, time_features, flat_noise, critic.schedule.reverse_coefficients,
+        critic.clip_denoised,
+    )
+    if chain is None:
+        samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target, location=location)
+    else:  # eq. 13's pass: the chain's backward by hand (chain_gradient.py), the rest through autograd
+        samples = critic.normalizer.denormalize(chain if location is None else chain + location, target=target)
     return samples.view(n, num_samples, *batch, 1)
 
 

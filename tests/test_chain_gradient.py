@@ -1,0 +1,145 @@
+"""The hand-written backward of the reverse chain (chain_gradient.py) against autograd, vmap and torch.func."""
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
+from torchrl_vdrl.chain_gradient import autograd_reverse_chain
+from torchrl_vdrl.ensemble import ensemble_sample
+
+from .conftest import make_batch, make_tanh_actor
+
+HAND_NODE = "_ChainWithConditionGradientBackward"
+
+
+def _ensemble(location_head=True, activation=nn.Mish, clip=1.0):
+    """Two members with non-zero output layers; a small clip, so that the clamp is active in some elements."""
+    critic = DiffusionCritic(
+        DenoisingMLP(3, 2, (16, 16), activation=activation, location_head=location_head), NoiseSchedule(5),
+        clip_denoised=clip,
+    )
+    members = [DenoisingMLP(3, 2, (16, 16), activation=activation, location_head=location_head) for _ in range(2)]
+    for member in members:
+        for name, value in member.named_parameters():
+            nn.init.normal_(value, std=0.2)
+    critic.normalizer.update_(torch.randn(64, 1) * 20 + 100)
+    with torch.no_grad():  # target statistics unlike the online ones, so that target=True is told apart
+        critic.normalizer.target_loc.add_(7.0)
+        critic.normalizer.target_var.mul_(2.0)
+    return critic, TensorDict.from_modules(*members).detach()
+
+
+def _graph_names(tensor):
+    names, stack, seen = set(), [tensor.grad_fn], set()
+    while stack:
+        node = stack.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        names.add(type(node).__name__)
+        stack.extend(next_node for next_node, _ in node.next_functions)
+    return names
+
+
+def _sample_and_grad(critic, params, obs, act, noise, target, reference=False):
+    act = act.clone().requires_grad_()
+    obs = obs.clone().requires_grad_()
+    out = ensemble_sample(critic, params, obs, act, noise.shape[2], noise=noise, target=target, reference=reference)
+    weights = torch.linspace(-1, 2, out.numel()).view(out.shape)  # an arbitrary upstream gradient
+    grads = torch.autograd.grad((out * weights).sum(), [act, obs])
+    return out, grads, _graph_names(out)
+
+
+@pytest.mark.parametrize("num_samples", [1, 3])
+@pytest.mark.parametrize("location_head", [True, False])
+@pytest.mark.parametrize("target", [False, True])
+def test_hand_backward_equals_autograd_and_vmap(num_samples, location_head, target):
+    critic, params = _ensemble(location_head)
+    obs, act = torch.randn(6, 4, 3), torch.rand(6, 4, 2) * 2 - 1
+    noise = torch.randn(2, critic.num_steps, num_samples, 6, 4, 1)
+    fast, fast_grads, fast_graph = _sample_and_grad(critic, params, obs, act, noise, target)
+    with autograd_reverse_chain():
+        slow, slow_grads, slow_graph = _sample_and_grad(critic, params, obs, act, noise, target)
+    ref, ref_grads, _ = _sample_and_grad(critic, params, obs, act, noise, target, reference=True)
+    assert HAND_NODE in fast_graph and HAND_NODE not in slow_graph
+    assert fast.shape == (2, num_samples, 6, 4, 1)
+    torch.testing.assert_close(fast, slow, rtol=1e-6, atol=0)  # the same forward arithmetic, to float rounding
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-4)
+    for g_fast, g_slow, g_ref in zip(fast_grads, slow_grads, ref_grads):
+        assert g_fast.abs().sum() > 0
+        torch.testing.assert_close(g_fast, g_slow, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-4)
+
+
+def test_clipping_is_active_and_its_gradient_follows_the_clamp():
+    """The clip of the test ensemble changes samples and gradients (so the tests above cover it), and the hand
+    backward matches autograd without the clip too."""
+    critic, params = _ensemble()
+    obs, act = torch.randn(32, 3), torch.rand(32, 2) * 2 - 1
+    noise = torch.randn(2, critic.num_steps, 1, 32, 1)
+    clipped, clipped_grads, _ = _sample_and_grad(critic, params, obs, act, noise, False)
+    critic.clip_denoised = None
+    free, free_grads, _ = _sample_and_grad(critic, params, obs, act, noise, False)
+    with autograd_reverse_chain():
+        _, reference_grads, _ = _sample_and_grad(critic, params, obs, act, noise, False)
+    assert (clipped - free).abs().max() > 1e-2
+    assert (clipped_grads[0] - free_grads[0]).abs().max() > 1e-2
+    torch.testing.assert_close(free_grads[0], reference_grads[0], rtol=1e-4, atol=1e-5)
+
+
+def test_hand_backward_equals_torch_func_grad():
+    critic, params = _ensemble()
+    obs, act = torch.randn(5, 3), torch.rand(5, 2) * 2 - 1
+    noise = torch.randn(2, critic.num_steps, 2, 5, 1)
+
+    def total(action, reference):
+        return ensemble_sample(critic, params, obs, action, 2, noise=noise, reference=reference).mean(1).min(0).values.sum()
+
+    expected = torch.func.grad(total)(act, True)
+    action = act.clone().requires_grad_()
+    (got,) = torch.autograd.grad(total(action, False), action)
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_falls_back_where_it_does_not_apply():
+    """Weights that need a gradient, another activation, or no gradient asked for: the autograd path, same values."""
+    obs, act = torch.randn(4, 3), (torch.rand(4, 2) * 2 - 1).requires_grad_()
+    critic, params = _ensemble()
+    noise = torch.randn(2, critic.num_steps, 1, 4, 1)
+    trainable = params.clone()
+    for key, value in trainable.items(True, True):
+        if key[-1] != "frequencies":
+            value.requires_grad_()
+    out = ensemble_sample(critic, trainable, obs, act, noise=noise)
+    assert HAND_NODE not in _graph_names(out)
+    assert torch.autograd.grad(out.sum(), trainable["body", "1", "weight"])[0].abs().sum() > 0
+    relu_critic, relu_params = _ensemble(activation=nn.ReLU)
+    assert HAND_NODE not in _graph_names(ensemble_sample(relu_critic, relu_params, obs, act, noise=noise))
+    with torch.no_grad():
+        torch.testing.assert_close(ensemble_sample(critic, params, obs, act, noise=noise), out.detach())
+
+
+def test_actor_loss_gradient_is_the_same_on_both_paths():
+    """Through VDRLLoss as a user calls it: eq. 13's gradient on the actor equals the autograd path's."""
+    torch.manual_seed(0)
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (32, 32)), NoiseSchedule(10))
+    loss = VDRLLoss(make_tanh_actor(), critic)
+    for value in loss.value_network_params.values(True, True):
+        if value.requires_grad:
+            value.data.normal_(0, 0.2)
+    batch = make_batch(32)
+    grads = []
+    for hand in (True, False):
+        torch.manual_seed(1)
+        if hand:
+            out = loss.actor_loss(batch)[0]
+        else:
+            with autograd_reverse_chain():
+                out = loss.actor_loss(batch)[0]
+        leaves = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+        grads.append((out, torch.autograd.grad(out, leaves)))
+    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=1e-6, atol=1e-6)
+    for g_hand, g_autograd in zip(grads[0][1], grads[1][1]):
+        assert g_hand.abs().sum() > 0
+        torch.testing.assert_close(g_hand, g_autograd, rtol=1e-4, atol=1e-6)

@@ -1,0 +1,153 @@
+"""The actor's gradient through the reverse chain, written by hand (eq. 13; issue #12).
+
+Eq. 13 differentiates the critics' return samples with respect to the action only: their weights are detached.
+Through autograd, the T-step chain of the N-member ensemble records about 14 nodes per step (the actor loss: 203
+nodes; 66 with this backward), each keeping its inputs for a backward that also computes what is not needed. The backward needs far less: the action enters the chain
+only through the condition c = W_c [s, a] + b, the first-layer term that is the same at every step, so
+
+    d Z / d c = sum over steps t of d Z / d h_1(t),   h_1(t) = c + W_t time(t) + w_x x_t   (the first pre-activation),
+
+and d Z / d h_1(t) comes from walking the steps back: per step and hidden layer one transposed matmul and one
+product with the activation's derivative, kept from the forward pass (one fused Mish kernel returns value and
+derivative), plus the clip mask and the posterior step's two coefficients. Autograd carries d Z / d c on to (s, a)
+(one matmul) and through the location head, which is outside the chain.
+
+The fast path covers :class:`~torchrl_vdrl.denoiser.DenoisingMLP` with Mish activations (the paper's) in the
+stacked ensemble, whenever the weights are detached and a gradient is asked for; anything else runs the autograd
+path of :meth:`DiffusionCritic.reverse_chain`, which stays the reference (``tests/test_chain_gradient.py`` checks
+that both give the same values and gradients).
+"""
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import torch
+from torch import nn
+
+from .activations import Mish, mish_and_derivative
+
+Coefficients = list[tuple[float, float, float, float, float]]
+
+_enabled = True
+
+
+@contextlib.contextmanager
+def autograd_reverse_chain() -> Iterator[None]:
+    """Inside this block every reverse chain is differentiated by autograd, the reference path (for checks and
+    for ``benchmarks/update_speed.py``'s comparison); outside it the hand-written backward is used where it applies."""
+    global _enabled
+    previous, _enabled = _enabled, False
+    try:
+        yield
+    finally:
+        _enabled = previous
+
+
+class _ChainWithConditionGradient(torch.autograd.Function):
+    """u_0 of the reverse chain from the condition; the backward returns d u_0 / d condition only."""
+
+    @staticmethod
+    def forward(
+        ctx,
+        condition: torch.Tensor,  # [N, 1, B, W]
+        layers: list[tuple[torch.Tensor, torch.Tensor]],  # the body's Linear layers: weight [N, out, in], bias [N, out]
+        input_weight: torch.Tensor,  # [N, W, 1]: the x_t column of the first layer
+        time_features: torch.Tensor,  # [T, N, 1, 1, W]
+        noise: torch.Tensor,  # [T, N, K, B, 1]
+        coefficients: Coefficients,
+        clip: float | None,
+    ) -> torch.Tensor:
+        num_steps, n, k, b, _ = noise.shape
+        x_weight = input_weight.view(n, 1, 1, -1)
+        x = noise[0]
+        derivatives: list[list[torch.Tensor]] = []
+        masks: list[torch.Tensor] = []
+        for t in reversed(range(num_steps)):
+            h = torch.addcmul(condition + time_features[t], x, x_weight).view(n, k * b, -1)
+            step_derivatives = []
+            for weight, bias in layers:  # the body is (activation, Linear) pairs, see DenoisingMLP
+                h, derivative = mish_and_derivative(h)
+                step_derivatives.append(derivative)
+                h = torch.baddbmm(bias.unsqueeze(-2), h, weight.transpose(-1, -2))
+            derivatives.append(step_derivatives)
+            # The step of DiffusionCritic.reverse_chain: x_0 from the noise prediction, clip, posterior draw.
+            sqrt_ab, sqrt_ratio, coef1, coef2, sigma = coefficients[t]
+            x0 = torch.add(x * sqrt_ab, h.view(n, k, b, 1), alpha=-sqrt_ratio)
+            if clip is not None:
+                masks.append((x0 >= -clip) & (x0 <= clip))  # where clamp passes the gradient, as torch's does
+                x0 = x0.clamp(-clip, clip)
+            mean = torch.add(x0 * coef1, x, alpha=coef2)
+            x = mean if t == 0 else mean.add_(noise[t], alpha=sigma)
+        ctx.layers, ctx.input_weight, ctx.coefficients = layers, input_weight, coefficients
+        ctx.derivatives, ctx.masks, ctx.shape = derivatives, masks, (num_steps, n, k, b)
+        return x
+
+    @staticmethod
+    def backward(ctx, grad_output: torch.Tensor):
+        num_steps, n, k, b = ctx.shape
+        grad = grad_output  # d L / d x_{t-1}, [N, K, B, 1]
+        grad_condition = None
+        # The forward ran t = T-1 ... 0 (its list index T-1-t); walk back from t = 0.
+        for t in range(num_steps):
+            index = num_steps - 1 - t
+            sqrt_ab, sqrt_ratio, coef1, coef2, _ = ctx.coefficients[t]
+            grad_x0 = grad * coef1
+            if ctx.masks:
+                grad_x0 = grad_x0 * ctx.masks[index]
+            grad_x = torch.add(grad * coef2, grad_x0, alpha=sqrt_ab)
+            h = (grad_x0 * -sqrt_ratio).view(n, k * b, 1)  # d L / d residual
+            for (weight, _), derivative in zip(reversed(ctx.layers), reversed(ctx.derivatives[index])):
+                # Through the Linear, then the activation; the output layer's single row is an outer product, which
+                # a broadcast product computes several times faster than a batched matmul with inner size 1.
+                h = h * weight if weight.shape[-2] == 1 else torch.bmm(h, weight)
+                h = h.mul_(derivative)
+            grad_x = grad_x.add_(torch.bmm(h, ctx.input_weight).view(n, k, b, 1))
+            step_condition = h.view(n, k, b, -1).sum(1, keepdim=True)
+            grad_condition = step_condition if grad_condition is None else grad_condition.add_(step_condition)
+            grad = grad_x
+        return grad_condition, None, None, None, None, None, None
+
+
+def _body_layers(body: nn.Sequential) -> list[int] | None:
+    """Indices of the body's Linear layers when it is (Mish, Linear) pairs, else ``None``."""
+    modules = list(body)
+    if len(modules) % 2:
+        return None
+    for activation, linear in zip(modules[::2], modules[1::2]):
+        if not isinstance(activation, (Mish, nn.Mish)) or not isinstance(linear, nn.Linear):
+            return None
+    return list(range(1, len(modules), 2))
+
+
+def chain_by_hand(
+    body: nn.Sequential,
+    params,
+    condition: torch.Tensor,
+    time_features: torch.Tensor,
+    noise: torch.Tensor,
+    coefficients: Coefficients,
+    clip: float | None,
+) -> torch.Tensor | None:
+    """The reverse chain's u_0 (``[N, K, B, 1]``) with the hand-written backward, or ``None`` where it does not
+    apply (another activation, weights that need a gradient, no gradient asked for, inside ``torch.compile`` or
+    ``torch.vmap``, or inside :func:`autograd_reverse_chain`): the caller then runs the autograd path.
+
+    ``params`` are the stacked denoiser weights of ``torchrl_vdrl.ensemble``; shapes as there.
+    """
+    if not (_enabled and torch.is_grad_enabled() and condition.requires_grad):
+        return None
+    if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
+        return None  # the surrounding transform differentiates the plain ops better than it traces this function
+    indices = _body_layers(body)
+    if indices is None or time_features.requires_grad:
+        return None
+    tensors = [params.get(("input_layer", "weight"))]
+    layers = []
+    for index in indices:
+        weight, bias = params.get(("body", str(index), "weight")), params.get(("body", str(index), "bias"))
+        tensors += [weight, bias]
+        layers.append((weight, bias))
+    if any(tensor.requires_grad for tensor in tensors):
+        return None
+    return _ChainWithConditionGradient.apply(condition, layers, tensors[0], time_features, noise, coefficients, clip)
