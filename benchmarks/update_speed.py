@@ -8,7 +8,8 @@ A full update is: loss, backward, optimiser steps, SoftUpdate. Both use 2x256 cr
 actor, batch 256; VDRL uses T diffusion steps, Mish critics and GeLU actor (the paper), SAC ReLU (TorchRL's
 recipe). Prints medians, the ratios VDRL / SAC, the multiply-add count of each update, the GFLOP/s reached,
 the GFLOP/s of a plain batched 256x256 matmul in the same run, and the latency of one action. VDRL's
-critic-only step (its critics' loss alone, what ``algo.policy_delay`` = k runs k - 1 times out of k) is timed too,
+critic-only step (its critics' loss alone, what ``algo.policy_delay`` = k runs k - 1 times out of k) is timed too
+(all updates of one mode interleaved, one call of each in turn),
 and the mean update at ``--policy-delay`` (default 2) is derived from the two. The eager VDRL update is also timed
 with eq. 13's reverse chain differentiated by autograd (``vdrl_autograd_chain``), the path before the hand-written
 backward of ``torchrl_vdrl/chain_gradient.py``. Issue #12's targets are printed beside the figures.
@@ -117,6 +118,24 @@ def median_ms(fn, repeats, warmup, device):
     return statistics.median(times)
 
 
+def interleaved_median_ms(fns: dict, repeats: int, warmup: int, device) -> dict:
+    """The median time of each of ``fns``, called in turn ``repeats`` times after ``warmup`` rounds."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            start = time.perf_counter()
+            fn()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            times[name].append((time.perf_counter() - start) * 1e3)
+    return {name: statistics.median(values) for name, values in times.items()}
+
+
 def mlp_flops(rows, sizes):
     """2 x multiply-adds of a dense MLP with layer sizes ``sizes`` on ``rows`` inputs."""
     return 2 * rows * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
@@ -193,11 +212,14 @@ def main():
     results = {"device": str(device), "args": vars(args)}
     if device.type == "cuda":
         results["device_name"] = torch.cuda.get_device_name()
-    for name, factory, critic_only in (("vdrl", make_vdrl, False), ("vdrl_autograd_chain", make_vdrl, False),
-                                       ("vdrl_critic_only", make_vdrl, True), ("sac", make_sac, False)):
-        for mode in modes if name != "vdrl_autograd_chain" else ["eager"]:
-            loss = factory(args, device)
-            update = make_update(loss, critic_only)
+    variants = (("vdrl", make_vdrl, False), ("vdrl_autograd_chain", make_vdrl, False),
+                ("vdrl_critic_only", make_vdrl, True), ("sac", make_sac, False))
+    for mode in modes:
+        updates = {}
+        for name, factory, critic_only in variants:
+            if name == "vdrl_autograd_chain" and mode != "eager":
+                continue  # inside torch.compile the chain always runs through autograd
+            update = make_update(factory(args, device), critic_only)
             if name == "vdrl_autograd_chain":
                 update = _with_autograd_chain(update)
             if mode == "compile":
@@ -205,10 +227,13 @@ def main():
                 start = time.perf_counter()
                 update(data)
                 results[f"{name}_{mode}_compile_s"] = time.perf_counter() - start
-            results[f"{name}_{mode}_ms"] = median_ms(lambda: update(data), args.repeats, 3, device)
-            print(f"{name:5s} {mode:8s} {results[f'{name}_{mode}_ms']:8.2f} ms / update", flush=True)
-        if name in ("vdrl", "sac"):
-            results[f"{name}_inference_ms"] = inference_ms(factory(args, device), args, device)
+            updates[name] = functools.partial(update, data)
+        # Interleaved: one call of each in turn, so that a drift of the machine's speed falls on all of them alike.
+        for name, ms in interleaved_median_ms(updates, args.repeats, 3, device).items():
+            results[f"{name}_{mode}_ms"] = ms
+            print(f"{name:5s} {mode:8s} {ms:8.2f} ms / update", flush=True)
+    for name, factory in (("vdrl", make_vdrl), ("sac", make_sac)):
+        results[f"{name}_inference_ms"] = inference_ms(factory(args, device), args, device)
     results["vdrl_gflop"] = vdrl_flops(args) / 1e9
     results["sac_gflop"] = sac_flops(args) / 1e9
     results["matmul_gflops"] = matmul_gflops(device, args.repeats)
