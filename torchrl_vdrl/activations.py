@@ -35,20 +35,22 @@ def _forward(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     return x * t, n, t
 
 
-def _backward(grad_output: torch.Tensor, x: torch.Tensor, n: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+def _derivative(x: torch.Tensor, n: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     # t + x (1 - t^2) sigmoid(x), with sigmoid(x) = n / (1 + n)
-    return grad_output * torch.addcmul(t, x * (1 - t * t), n / (1 + n))
+    return torch.addcmul(t, x * (1 - t * t), n / (1 + n))
+
+
+def _backward(grad_output: torch.Tensor, x: torch.Tensor, n: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    return grad_output * _derivative(x, n, t)
 
 
 def _value(x: torch.Tensor) -> torch.Tensor:
-    n = torch.exp(x.clamp(max=_CLAMP))
-    m = n * (n + 2)
-    return x * (m / (m + 2))  # as _forward computes it, to the bit
+    return _forward(x)[0]  # the compiler drops the unused outputs
 
 
 def _value_and_derivative(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     y, n, t = _forward(x)
-    return y, torch.addcmul(t, x * (1 - t * t), n / (1 + n))
+    return y, _derivative(x, n, t)
 
 
 class _Kernels:

@@ -25,9 +25,8 @@ from collections.abc import Iterator
 import torch
 from torch import nn
 
-from .activations import Mish, mish_and_derivative
-
-Coefficients = list[tuple[float, float, float, float, float]]
+from .activations import Mish, _transformed, mish_and_derivative
+from .schedule import NoiseSchedule
 
 _enabled = True
 
@@ -55,7 +54,7 @@ class _ChainWithConditionGradient(torch.autograd.Function):
         input_weight: torch.Tensor,  # [N, W, 1]: the x_t column of the first layer
         time_features: torch.Tensor,  # [T, N, 1, 1, W]
         noise: torch.Tensor,  # [T, N, K, B, 1]
-        coefficients: Coefficients,
+        schedule: NoiseSchedule,
         clip: float | None,
     ) -> torch.Tensor:
         num_steps, n, k, b, _ = noise.shape
@@ -72,14 +71,13 @@ class _ChainWithConditionGradient(torch.autograd.Function):
                 h = torch.baddbmm(bias.unsqueeze(-2), h, weight.transpose(-1, -2))
             derivatives.append(step_derivatives)
             # The step of DiffusionCritic.reverse_chain: x_0 from the noise prediction, clip, posterior draw.
-            sqrt_ab, sqrt_ratio, coef1, coef2, sigma = coefficients[t]
+            sqrt_ab, sqrt_ratio = schedule.reverse_coefficients[t][:2]
             x0 = torch.add(x * sqrt_ab, h.view(n, k, b, 1), alpha=-sqrt_ratio)
             if clip is not None:
                 masks.append((x0 >= -clip) & (x0 <= clip))  # where clamp passes the gradient, as torch's does
                 x0 = x0.clamp(-clip, clip)
-            mean = torch.add(x0 * coef1, x, alpha=coef2)
-            x = mean if t == 0 else mean.add_(noise[t], alpha=sigma)
-        ctx.layers, ctx.input_weight, ctx.coefficients = layers, input_weight, coefficients
+            x = schedule.posterior_step(x0, x, t, noise[t])
+        ctx.layers, ctx.input_weight, ctx.coefficients = layers, input_weight, schedule.reverse_coefficients
         ctx.derivatives, ctx.masks, ctx.shape = derivatives, masks, (num_steps, n, k, b)
         return x
 
@@ -126,7 +124,7 @@ def chain_by_hand(
     condition: torch.Tensor,
     time_features: torch.Tensor,
     noise: torch.Tensor,
-    coefficients: Coefficients,
+    schedule: NoiseSchedule,
     clip: float | None,
 ) -> torch.Tensor | None:
     """The reverse chain's u_0 (``[N, K, B, 1]``) with the hand-written backward, or ``None`` where it does not
@@ -137,7 +135,7 @@ def chain_by_hand(
     """
     if not (_enabled and torch.is_grad_enabled() and condition.requires_grad):
         return None
-    if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
+    if _transformed():
         return None  # the surrounding transform differentiates the plain ops better than it traces this function
     indices = _body_layers(body)
     if indices is None or time_features.requires_grad:
@@ -150,4 +148,4 @@ def chain_by_hand(
         layers.append((weight, bias))
     if any(tensor.requires_grad for tensor in tensors):
         return None
-    return _ChainWithConditionGradient.apply(condition, layers, tensors[0], time_features, noise, coefficients, clip)
+    return _ChainWithConditionGradient.apply(condition, layers, tensors[0], time_features, noise, schedule, clip)

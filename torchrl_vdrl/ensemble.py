@@ -152,7 +152,7 @@ def ensemble_sample(
     condition = stacked.condition(flat_observation, flat_action)
     location = stacked.location(flat_observation, flat_action)
     chain = chain_by_hand(
-        critic.denoiser.body, params, condition, time_features, flat_noise, critic.schedule.reverse_coefficients,
+        critic.denoiser.body, params, condition, time_features, flat_noise, critic.schedule,
         critic.clip_denoised,
     )
     if chain is None:
