@@ -2,12 +2,14 @@
 
     python benchmarks/critic_quality.py outputs/InvertedPendulum/vdrl/seed0_<time> 2000 6000
     python benchmarks/critic_quality.py <run dir> 6000 --local 0.5 --actions 5 --rollouts 8
+    python benchmarks/critic_quality.py <run dir> 8000 --near-termination 3
 
-For each checkpoint: states from its replay buffer (the last 1 000 transitions: the latest policy's), a grid of
-actions at each (``--local d``: the policy's mean action +- d, else the whole action range), and the *soft* Q of the
-checkpoint's own stochastic policy at every (state, action) from Monte-Carlo rollouts (the state is set through
-``qpos, qvel = observation``, which holds for InvertedPendulum; rollouts share their random numbers across a state's
-actions, so differences between actions are sharp). The critic is asked through the recipe's own Q estimate (VDRL:
+For each checkpoint: states from its replay buffer (the last 1 000 transitions: the latest policy's; with
+``--near-termination K``, the latest transitions at most K steps before an episode terminated, where the action
+decides whether the pole falls), a grid of actions at each (``--local d``: the policy's mean action +- d, else the
+whole action range), and the *soft* Q of the checkpoint's own stochastic policy at every (state, action) from
+Monte-Carlo rollouts (the state is set through ``qpos, qvel = observation``, which holds for InvertedPendulum;
+rollouts share their random numbers across a state's actions, so differences between actions are sharp). The critic is asked through the recipe's own Q estimate (VDRL:
 min over critics of the mean of ``eval.q_samples`` samples; SAC, TD3: the min of the twins), and compared:
 
 - ``bias``: mean of Q_est - Q_MC; ``true_spread``: the std of the Monte-Carlo returns, the width of the true return
@@ -17,6 +19,8 @@ min over critics of the mean of ``eval.q_samples`` samples; SAC, TD3: the min of
   (1: the right amplitude); ``end_sign``: how often the critic gets the sign of Q(a_last) - Q(a_first) right;
 - ``greedy_regret``: Q_MC of the best action minus Q_MC of the action the critic rates best;
 - ``state_corr``, ``state_slope``: the same across states, of the mean over the actions;
+- ``terminal_bias`` (with ``--near-termination``): Q_est - r at the terminating transitions among the latest
+  3 000, where the target is the reward alone, exactly;
 - the policy on those states: ``policy_scale`` (the Gaussian's pre-tanh scale), ``action_std`` (of its sampled
   actions), and ``slope_mu``, the mean |dQ_est / d mu| at its sampled actions (mu the Gaussian's mean): how hard the
   critic pushes the policy's mean, whatever the sign.
@@ -90,6 +94,22 @@ def monte_carlo_q(cfg, actor, params, alpha: float, observations: torch.Tensor, 
     return torch.tensor(means, dtype=torch.float32), torch.tensor(stds, dtype=torch.float32)
 
 
+def steps_to_termination(transitions: TensorDict) -> torch.Tensor:
+    """Per transition of a one-env buffer's content (stored in order), the steps until its episode terminates (0:
+    the terminating transition itself); a large number where the episode was truncated or has not ended."""
+    done = transitions["next", "done"].reshape(-1).tolist()
+    terminated = transitions["next", "terminated"].reshape(-1).tolist()
+    never = 1 << 30
+    steps, count = [never] * len(done), never
+    for i in range(len(done) - 1, -1, -1):
+        if done[i]:
+            count = 0 if terminated[i] else never
+        elif count < never:
+            count += 1
+        steps[i] = count
+    return torch.tensor(steps)
+
+
 def profile_figures(estimate: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
     """Agreement of ``estimate`` with ``truth``, both ``[states, actions]``."""
     e, m = estimate - estimate.mean(1, keepdim=True), truth - truth.mean(1, keepdim=True)
@@ -139,8 +159,21 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
     alpha = float(loss.log_alpha.detach().exp()) if hasattr(loss, "log_alpha") else 0.0
     params = loss.actor_network_params.detach()
 
-    recent = min(len(buffer), 1000)  # the buffer fills in order: its end holds the latest policy's states
-    index = len(buffer) - recent + torch.randint(0, recent, (args.states,), generator=torch.Generator().manual_seed(args.seed))
+    generator = torch.Generator().manual_seed(args.seed)
+    if args.near_termination is None:
+        recent = min(len(buffer), 1000)  # the buffer fills in order: its end holds the latest policy's states
+        index = len(buffer) - recent + torch.randint(0, recent, (args.states,), generator=generator)
+    else:
+        transitions = buffer[torch.arange(len(buffer))]
+        steps = steps_to_termination(transitions)
+        candidates = torch.nonzero(steps <= args.near_termination).squeeze(-1)
+        candidates = candidates[-min(len(candidates), 300):]  # the latest ones: the current policy's failures
+        index = candidates[torch.randint(0, len(candidates), (args.states,), generator=generator)]
+        # The one Q known exactly from the buffer: at a terminating transition, Q(s, a) is its reward.
+        last = torch.nonzero(steps[-3000:] == 0).squeeze(-1) + max(len(steps) - 3000, 0)  # within the latest 3 000
+        with torch.no_grad():
+            terminal_q = make_q_estimate(cfg, loss)(transitions["observation"][last], transitions["action"][last])
+        terminal_bias = (terminal_q - transitions["next", "reward"][last].reshape(-1)).mean().item()
     states = buffer[index]["observation"]
     space = actor.spec["action"].space
     if args.local is not None:
@@ -157,6 +190,8 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
     row = {"alpha": alpha, "q_mc": truth.mean().item(), "true_spread": true_std.mean().item(),
            **profile_figures(estimate.view(args.states, -1), truth.view(args.states, -1))}
     row.update(policy_figures(cfg, loss, actor, params, states))
+    if args.near_termination is not None:
+        row["terminal_bias"] = terminal_bias
     if isinstance(loss, VDRLLoss):
         with torch.no_grad():
             samples = ensemble_sample(loss.critic, loss.value_network_params, observations, actions, 16, coupling=loss.coupling)
@@ -172,6 +207,8 @@ def main() -> None:
     parser.add_argument("--actions", type=int, default=7)
     parser.add_argument("--rollouts", type=int, default=4)
     parser.add_argument("--local", type=float, default=None, help="actions at the policy's mean +- this")
+    parser.add_argument("--near-termination", type=int, default=None, metavar="K",
+                        help="states at most K steps before a termination (the latest 300 such transitions)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)

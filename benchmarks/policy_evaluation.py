@@ -1,6 +1,6 @@
 """Does the diffusion critic estimate the value it is trained on? Critic-only training on MDPs whose Q is known.
 
-    python benchmarks/policy_evaluation.py                         # 4 MDPs x 3 seeds (~1.5 h on 2 cores)
+    python benchmarks/policy_evaluation.py                         # 4 MDPs x 3 seeds (~3 h on 2 cores)
     python benchmarks/policy_evaluation.py --seeds 0 --variants default mean no_location independent previous
     python benchmarks/policy_evaluation.py --mdps bimodal_chain --updates-scale 0.25 --out /tmp/pe
 
@@ -43,11 +43,13 @@ class Budget:
 # paper's tau = 0.005 would need 4x (20x on the chains) as many updates for the same fixed point; the
 # per-backup errors this benchmark measures do not depend on it (``--tau`` sets one rate for all). The coin
 # chain's estimates average 64 samples: its return is two atoms 4 apart, so 16 leave a Monte-Carlo error of
-# ~1% of mean |Q| in the bias.
+# ~1% of mean |Q| in the bias. The chains get 18 000 updates: the diffusion critic approaches their fixed point
+# from below, overshoots it by ~1.5% at 6 000 updates and relaxes onto it over the next ~10 000 (+1.28% at
+# 9 000, +0.11% at 15 000, +0.01% at 18 000, seed 0), where the regression critic approaches from below only.
 BUDGETS = {
     "linear_quadratic": Budget(updates=8_000, every=1_000, tau=0.02),
-    "self_loop_chain": Budget(updates=6_000, every=1_000, tau=0.1),
-    "self_loop_chain_noisy_policy": Budget(updates=6_000, every=1_000, tau=0.1),
+    "self_loop_chain": Budget(updates=18_000, every=3_000, tau=0.1),
+    "self_loop_chain_noisy_policy": Budget(updates=18_000, every=3_000, tau=0.1),
     "bimodal_chain": Budget(updates=4_000, every=500, tau=0.02, samples=64),
 }
 VARIANTS = {
@@ -59,7 +61,10 @@ VARIANTS = {
     "anchored": {"critic": {"location_regression": 1.0}},  # eq. 10 plus the location's squared error
     "targets8": {"loss": {"targets_per_transition": 8}},  # 8 eq. 11 targets per transition, each an eq. 10 term
 }
-# Issue #10's targets, on the final measurement, mean over seeds.
+# Issue #10's targets, mean over seeds, checked twice: on the final measurement, and on the *settled* estimate
+# (each seed's mean over the measurements of the run's last quarter), which a critic whose estimate fluctuates
+# between measurements (the coin chain's: +-5% of mean |Q| from one measurement to the next) needs for a bias
+# that is not one draw of that fluctuation.
 RELATIVE_BIAS_DEFAULT, RELATIVE_BIAS_MEAN, REGRESSION_WITHIN = 0.05, 0.02, 0.02
 MODE_MASS, BETWEEN_MASS = 0.3, 0.2
 
@@ -91,42 +96,54 @@ def _final(results: list[dict], mdp: str, critic: str, key: str) -> list[float]:
     return [r["history"][-1][critic][key] for r in results if r["mdp"] == mdp and key in r["history"][-1][critic]]
 
 
+def _settled(results: list[dict], mdp: str, critic: str, key: str) -> list[float]:
+    """Per seed, the mean of ``key`` over the measurements of the run's last quarter."""
+    values = []
+    for r in results:
+        if r["mdp"] == mdp and key in r["history"][-1][critic]:
+            start = 0.75 * r["history"][-1]["step"]
+            values.append(statistics.fmean(h[critic][key] for h in r["history"] if h["step"] > start))
+    return values
+
+
 COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "grad_error", "mode_low", "mode_high", "between"]
 
 
 def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
-    """Markdown tables of the final figures (mean ± std over seeds) and the target checks."""
+    """Markdown tables of the final figures (mean ± std over seeds), the settled bias, and the target checks."""
     lines, checks = [], []
     for mdp in sorted({r["mdp"] for r in results}):
         seeds = sorted(r["seed"] for r in results if r["mdp"] == mdp)
         first = results[[r["mdp"] for r in results].index(mdp)]
-        lines += [f"\n### {mdp} ({len(seeds)} seeds, {first['history'][-1]['step']} updates, tau {first['tau']})\n", "| critic | " + " | ".join(COLUMNS) + " |",
-                  "|---" * (len(COLUMNS) + 1) + "|"]
+        header = [*COLUMNS, "settled relative_bias"]
+        lines += [f"\n### {mdp} ({len(seeds)} seeds, {first['history'][-1]['step']} updates, tau {first['tau']})\n",
+                  "| critic | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
         for critic in [*variants, "regression"]:
             cells = []
-            for key in COLUMNS:
-                values = _final(results, mdp, critic, key)
+            for values in [*(_final(results, mdp, critic, key) for key in COLUMNS), _settled(results, mdp, critic, "relative_bias")]:
                 cells.append("" if not values else "{:+.3f} ± {:.3f}".format(*_mean_std(values)))
             lines.append(f"| {critic} | " + " | ".join(cells) + " |")
-        regression = abs(statistics.fmean(_final(results, mdp, "regression", "relative_bias")))
+        for when, figures in (("final", _final), ("settled", _settled)):
+            regression = abs(statistics.fmean(figures(results, mdp, "regression", "relative_bias")))
 
-        def check(name: str, ok: bool, text: str) -> None:
-            checks.append(f"[{'PASS' if ok else 'FAIL'}] {mdp}: {name}: {text}")
+            def check(name: str, ok: bool, text: str) -> None:
+                checks.append(f"[{'PASS' if ok else 'FAIL'}] {mdp} ({when}): {name}: {text}")
 
-        if "default" in variants:
-            default = statistics.fmean(_final(results, mdp, "default", "relative_bias"))
-            check("|bias| default <= regression", abs(default) <= regression, f"{abs(default):.2%} vs {regression:.2%}")
-            if regression <= REGRESSION_WITHIN:
-                check(f"|bias| default <= {RELATIVE_BIAS_DEFAULT:.0%}", abs(default) <= RELATIVE_BIAS_DEFAULT, f"{abs(default):.2%}")
-            else:
-                checks.append(f"[----] {mdp}: the regression critic is {regression:.2%} off (> {REGRESSION_WITHIN:.0%}): no 5% target here")
-            if _final(results, mdp, "default", "mode_low"):
-                low, high, between = (statistics.fmean(_final(results, mdp, "default", k)) for k in ("mode_low", "mode_high", "between"))
-                check("both modes", min(low, high) >= MODE_MASS and between <= BETWEEN_MASS,
-                      f"mass {low:.2f} / {high:.2f} at the atoms, {between:.2f} between (>= {MODE_MASS}, <= {BETWEEN_MASS})")
-        if "mean" in variants and regression <= REGRESSION_WITHIN:
-            mean = statistics.fmean(_final(results, mdp, "mean", "relative_bias"))
-            check(f"|bias| selection=mean <= {RELATIVE_BIAS_MEAN:.0%}", abs(mean) <= RELATIVE_BIAS_MEAN, f"{abs(mean):.2%}")
+            if "default" in variants:
+                default = statistics.fmean(figures(results, mdp, "default", "relative_bias"))
+                check("|bias| default <= regression", abs(default) <= regression, f"{abs(default):.2%} vs {regression:.2%}")
+                if regression <= REGRESSION_WITHIN:
+                    check(f"|bias| default <= {RELATIVE_BIAS_DEFAULT:.0%}", abs(default) <= RELATIVE_BIAS_DEFAULT, f"{abs(default):.2%}")
+                else:
+                    checks.append(f"[----] {mdp} ({when}): the regression critic is {regression:.2%} off (> {REGRESSION_WITHIN:.0%}): "
+                                  "no 5% target here")
+                if when == "final" and _final(results, mdp, "default", "mode_low"):
+                    low, high, between = (statistics.fmean(_final(results, mdp, "default", k)) for k in ("mode_low", "mode_high", "between"))
+                    check("both modes", min(low, high) >= MODE_MASS and between <= BETWEEN_MASS,
+                          f"mass {low:.2f} / {high:.2f} at the atoms, {between:.2f} between (>= {MODE_MASS}, <= {BETWEEN_MASS})")
+            if "mean" in variants and regression <= REGRESSION_WITHIN:
+                mean = statistics.fmean(figures(results, mdp, "mean", "relative_bias"))
+                check(f"|bias| selection=mean <= {RELATIVE_BIAS_MEAN:.0%}", abs(mean) <= RELATIVE_BIAS_MEAN, f"{abs(mean):.2%}")
     return "\n".join(lines), checks
 
 
@@ -209,7 +226,8 @@ def main() -> None:
     tables, checks = report(results, args.variants)
     paths = plot(results, args.variants, args.out)
     rates = ", ".join(f"{m} {budgets[m].tau}" for m in args.mdps)
-    text = (f"# Known-Q policy evaluation (cells {args.cells}; tau: {rates})\n\nFinal measurement, mean ± std over seeds."
+    text = (f"# Known-Q policy evaluation (cells {args.cells}; tau: {rates})\n\nFinal measurement, mean ± std over seeds; "
+            "settled: each seed's mean over the measurements of its last quarter."
             f"{tables}\n\n## Targets\n\n" + "\n".join(f"- {c}" for c in checks) + "\n\n"
             + "\n".join(f"![{p.stem}]({p.name})" for p in paths) + "\n")
     (args.out / "report.md").write_text(text)

@@ -1,0 +1,49 @@
+"""The benchmarks' own bookkeeping: the figures they report must be computed from the right measurements."""
+import importlib.util
+import sys
+from types import ModuleType
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from .conftest import ROOT
+
+
+def load_benchmark(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(mdp: str, seed: int, biases: list[float], every: int = 100) -> dict:
+    history = [{"step": every * (i + 1), "default": {"relative_bias": b}, "regression": {"relative_bias": -b / 10}}
+               for i, b in enumerate(biases)]
+    return {"mdp": mdp, "seed": seed, "tau": 0.1, "history": history, "variants": ["default"]}
+
+
+def test_settled_bias_is_the_mean_of_the_last_quarter_per_seed():
+    benchmark = load_benchmark("policy_evaluation")
+    # Eight measurements: the last quarter is the last two; a transient before them must not count.
+    results = [_run("chain", 0, [-0.5, -0.2, 0.1, 0.0, 0.0, 0.0, 0.02, 0.04]),
+               _run("chain", 1, [-0.5, -0.2, 0.1, 0.0, 0.0, 0.0, -0.01, 0.05]), _run("other", 0, [9.0] * 8)]
+    assert benchmark._settled(results, "chain", "default", "relative_bias") == pytest.approx([0.03, 0.02])
+    assert benchmark._final(results, "chain", "default", "relative_bias") == pytest.approx([0.04, 0.05])
+    _, checks = benchmark.report(results[:2], ["default"])
+    settled = [c for c in checks if "chain (settled): |bias| default <= 5%" in c]
+    assert settled == ["[PASS] chain (settled): |bias| default <= 5%: 2.50%"]
+    final_vs_regression = [c for c in checks if "chain (final): |bias| default <= regression" in c]
+    assert final_vs_regression == ["[FAIL] chain (final): |bias| default <= regression: 4.50% vs 0.45%"]
+
+
+def test_steps_to_termination_counts_back_from_each_termination_only():
+    critic_quality = load_benchmark("critic_quality")
+    # Episode A terminates at index 3, episode B is truncated at index 5, episode C has not ended.
+    done = torch.tensor([0, 0, 0, 1, 0, 1, 0, 0], dtype=torch.bool)
+    terminated = torch.tensor([0, 0, 0, 1, 0, 0, 0, 0], dtype=torch.bool)
+    transitions = TensorDict({"next": {"done": done.unsqueeze(-1), "terminated": terminated.unsqueeze(-1)}}, [8])
+    steps = critic_quality.steps_to_termination(transitions).tolist()
+    assert steps[:4] == [3, 2, 1, 0]
+    assert all(s >= 1 << 30 for s in steps[4:])
