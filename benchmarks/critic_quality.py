@@ -169,11 +169,6 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
         candidates = torch.nonzero(steps <= args.near_termination).squeeze(-1)
         candidates = candidates[-min(len(candidates), 300):]  # the latest ones: the current policy's failures
         index = candidates[torch.randint(0, len(candidates), (args.states,), generator=generator)]
-        # The one Q known exactly from the buffer: at a terminating transition, Q(s, a) is its reward.
-        last = torch.nonzero(steps[-3000:] == 0).squeeze(-1) + max(len(steps) - 3000, 0)  # within the latest 3 000
-        with torch.no_grad():
-            terminal_q = make_q_estimate(cfg, loss)(transitions["observation"][last], transitions["action"][last])
-        terminal_bias = (terminal_q - transitions["next", "reward"][last].reshape(-1)).mean().item()
     states = buffer[index]["observation"]
     space = actor.spec["action"].space
     if args.local is not None:
@@ -185,13 +180,18 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
     observations = states.repeat_interleave(args.actions, 0)
     actions = grid.reshape(-1, 1)
     truth, true_std = monte_carlo_q(cfg, actor, params, alpha, observations, actions, args.actions, args.rollouts)
+    q_estimate = make_q_estimate(cfg, loss)
     with torch.no_grad():
-        estimate = make_q_estimate(cfg, loss)(observations, actions)
+        estimate = q_estimate(observations, actions)
     row = {"alpha": alpha, "q_mc": truth.mean().item(), "true_spread": true_std.mean().item(),
            **profile_figures(estimate.view(args.states, -1), truth.view(args.states, -1))}
     row.update(policy_figures(cfg, loss, actor, params, states))
     if args.near_termination is not None:
-        row["terminal_bias"] = terminal_bias
+        # The one Q known exactly from the buffer: at a terminating transition, Q(s, a) is its reward.
+        last = torch.nonzero(steps[-3000:] == 0).squeeze(-1) + max(len(steps) - 3000, 0)  # within the latest 3 000
+        with torch.no_grad():
+            terminal_q = q_estimate(transitions["observation"][last], transitions["action"][last])
+        row["terminal_bias"] = (terminal_q - transitions["next", "reward"][last].reshape(-1)).mean().item()
     if isinstance(loss, VDRLLoss):
         with torch.no_grad():
             samples = ensemble_sample(loss.critic, loss.value_network_params, observations, actions, 16, coupling=loss.coupling)

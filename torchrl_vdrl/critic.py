@@ -168,9 +168,12 @@ class DiffusionCritic(TensorDictModuleBase):
             if self.clip_denoised is not None:
                 x0 = x0.clamp(-self.clip_denoised, self.clip_denoised)
             x = schedule.posterior_step(x0, x, t, noise[t])
-        if location is not None:
-            x = x + location
-        return self.normalizer.denormalize(x, target=target)
+        return self.to_returns(x, location, target=target)
+
+    def to_returns(self, u: torch.Tensor, location: torch.Tensor | None, target: bool = False) -> torch.Tensor:
+        """The chain's output u_0 shifted by ``location`` (m(s, a), when the denoiser has one) and mapped back to raw
+        returns (with the target statistics when ``target``)."""
+        return self.normalizer.denormalize(u if location is None else u + location, target=target)
 
     def denoising_loss(
         self,

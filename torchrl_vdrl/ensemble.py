@@ -158,7 +158,7 @@ def ensemble_sample(
     if chain is None:
         samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target, location=location)
     else:  # eq. 13's pass: the chain's backward by hand (chain_gradient.py), the rest through autograd
-        samples = critic.normalizer.denormalize(chain if location is None else chain + location, target=target)
+        samples = critic.to_returns(chain, location, target=target)
     return samples.view(n, num_samples, *batch, 1)
 
 
