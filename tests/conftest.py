@@ -1,4 +1,5 @@
 import importlib.util
+import sys
 from pathlib import Path
 from types import ModuleType, SimpleNamespace
 
@@ -15,12 +16,21 @@ ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "vdrl.py"
 
 
-def load_recipe(name: str = "vdrl_recipe") -> ModuleType:
-    """A fresh module of ``recipes/vdrl.py`` (a script, not a package module): tests may monkeypatch it freely."""
-    spec = importlib.util.spec_from_file_location(name, RECIPE)
+def load_script(path: Path, name: str) -> ModuleType:
+    """A fresh module of a script (not a package module): tests may monkeypatch it freely.
+
+    It is registered in ``sys.modules`` under ``name`` because dataclasses look their module up there.
+    """
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def load_recipe(name: str = "vdrl_recipe") -> ModuleType:
+    """A fresh module of ``recipes/vdrl.py``."""
+    return load_script(RECIPE, name)
 
 
 @pytest.fixture(autouse=True)

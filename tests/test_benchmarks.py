@@ -1,21 +1,15 @@
 """The benchmarks' own bookkeeping: the figures they report must be computed from the right measurements."""
-import importlib.util
-import sys
 from types import ModuleType
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from .conftest import ROOT
+from .conftest import ROOT, load_script
 
 
 def load_benchmark(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "benchmarks" / f"{name}.py", f"benchmark_{name}")
 
 
 def _run(mdp: str, seed: int, biases: list[float], every: int = 100) -> dict:
