@@ -4,12 +4,12 @@
     python benchmarks/policy_evaluation.py --seeds 0 --variants default mean no_location independent previous
     python benchmarks/policy_evaluation.py --mdps bimodal_chain --updates-scale 0.25 --out /tmp/pe
 
-On each MDP of ``torchrl_vdrl.known_q`` (linear-quadratic with a horizon, a chain with a self-loop under a
+On each MDP of ``torchrl_vdrl.known_q`` (linear-quadratic with a horizon, under a deterministic and under a Gaussian policy, a chain with a self-loop under a
 deterministic and under a Gaussian policy, a chain whose last reward is a fair coin), the VDRL critics of every ``--variants`` entry and a regression twin critic (TorchRL's
 ``TD3Loss``: clipped double Q, L2, the same 2x256 Mish nets) are trained through their real value losses on the
 *same* batches of off-policy transitions, evaluating a fixed policy. Printed and plotted over updates: the bias
 and mean absolute error of Q_est on a grid, the per-backup residual E[Z(s, a)] - E[y(s, a)], the sample spread,
-the action-gradient error, the min-of-samples pessimism E[min] - E[mean] of the targets, and, on the coin chain,
+the action-gradient error, the curvature in a against the true one (what sets a Gaussian actor's width), the min-of-samples pessimism E[min] - E[mean] of the targets, and, on the coin chain,
 the mass at each of the two true return atoms. At the end, every figure is checked against the targets of
 issue #10 (``TARGETS`` below). Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
 ``<out>/report.md`` and ``<out>/*.png``.
@@ -48,6 +48,7 @@ class Budget:
 # 9 000, +0.11% at 15 000, +0.01% at 18 000, seed 0), where the regression critic approaches from below only.
 BUDGETS = {
     "linear_quadratic": Budget(updates=8_000, every=1_000, tau=0.02),
+    "linear_quadratic_noisy_policy": Budget(updates=4_000, every=250, tau=0.02),
     "self_loop_chain": Budget(updates=18_000, every=3_000, tau=0.1),
     "self_loop_chain_noisy_policy": Budget(updates=18_000, every=3_000, tau=0.1),
     "bimodal_chain": Budget(updates=4_000, every=500, tau=0.02, samples=64),
@@ -60,6 +61,7 @@ VARIANTS = {
     "previous": {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}},  # before issue #10
     "anchored": {"critic": {"location_regression": 1.0}},  # eq. 10 plus the location's squared error
     "targets8": {"loss": {"targets_per_transition": 8}},  # 8 eq. 11 targets per transition, each an eq. 10 term
+    "target_samples8": {"loss": {"target_samples": 8}},  # each target critic's draw the mean of 8 (leaves eq. 11)
 }
 # Issue #10's targets, mean over seeds, checked twice: on the final measurement, and on the *settled* estimate
 # (each seed's mean over the measurements of the run's last quarter), which a critic whose estimate fluctuates
@@ -106,7 +108,7 @@ def _settled(results: list[dict], mdp: str, critic: str, key: str) -> list[float
     return values
 
 
-COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "grad_error", "mode_low", "mode_high", "between"]
+COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "grad_error", "curvature", "mode_low", "mode_high", "between"]
 
 
 def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
@@ -155,7 +157,7 @@ def plot(results: list[dict], variants: list[str], out: Path) -> list[Path]:
 
     paths = []
     panels = [("relative_bias", "bias / mean |Q|"), ("spread", "sample spread"), ("pessimism", "E[min] - E[mean] of targets"),
-              ("residual", "E[Z] - E[y] per backup")]
+              ("residual", "E[Z] - E[y] per backup"), ("curvature", "d2Q_est/da2 / d2Q/da2")]
     for mdp in sorted({r["mdp"] for r in results}):
         runs = [r for r in results if r["mdp"] == mdp]
         fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
@@ -170,7 +172,7 @@ def plot(results: list[dict], variants: list[str], out: Path) -> list[Path]:
                 line, = ax.plot(steps, mean, label=critic)
                 ax.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                                 color=line.get_color(), alpha=0.2)
-            ax.axhline(0, color="k", lw=0.5)
+            ax.axhline(1 if key == "curvature" else 0, color="k", lw=0.5)
             ax.set_title(title)
             ax.set_xlabel("updates")
         axes[0].legend(fontsize=8)

@@ -47,6 +47,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.location_head=maybe", "diffusion.location_head"),
         ("diffusion.location_regression=-0.5", "diffusion.location_regression"),
         ("diffusion.location_regression=[1]", "diffusion.location_regression"),
+        ("diffusion.detach_location=1", "diffusion.detach_location"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         ("algo.policy_delay=0", "algo.policy_delay"),
@@ -77,6 +78,12 @@ def test_bad_baseline_value_names_the_key(algo, override, key):
     validate_config(config(f"algo={algo}"))
     with pytest.raises(ConfigError, match=rf"config key {key}=.*must be"):
         validate_config(config(f"algo={algo}", override))
+
+
+def test_detach_location_without_a_location_regression_is_refused():
+    with pytest.raises(ConfigError, match="diffusion.detach_location=true needs diffusion.location_regression > 0"):
+        validate_config(config("diffusion.detach_location=true"))
+    validate_config(config("diffusion.detach_location=true", "diffusion.location_regression=0.1"))  # accepted
 
 
 def test_location_regression_without_a_location_head_is_refused():

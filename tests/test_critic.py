@@ -3,6 +3,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, ReturnNormalizer
+from torchrl_vdrl.ensemble import ensemble_denoising_loss
 
 from .conftest import make_critic
 
@@ -86,6 +87,53 @@ def test_location_regression_adds_the_locations_squared_error_and_trains_only_th
         DiffusionCritic(DenoisingMLP(3, 2, location_head=False), NoiseSchedule(10), location_regression=1.0)
     with pytest.raises(ValueError, match="location_regression must be >= 0, got -1"):
         DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), location_regression=-1)
+
+
+@pytest.mark.parametrize("path", ["critic", "ensemble"])
+def test_detach_location_keeps_eq_10_off_the_location_and_leaves_the_values(path):
+    """With ``detach_location`` the loss has the same value; eq. 10's gradient no longer reaches the location head
+    (only the regression term's does), and the residual net's gradient is unchanged; on the single critic and on
+    the batched ensemble path the loss uses."""
+    torch.manual_seed(0)
+    critics = {}
+    for detach in (False, True):
+        critic = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(10), location_regression=0.5,
+                                 detach_location=detach)
+        if detach:
+            critic.load_state_dict(critics[False].state_dict())
+        else:
+            torch.nn.init.normal_(critic.denoiser.location_net[-1].weight, std=0.5)
+            torch.nn.init.normal_(critic.denoiser.body[-1].weight, std=0.5)
+            critic.normalizer.update_(torch.tensor([[90.0], [110.0]]))
+        critics[detach] = critic
+    obs, act = torch.randn(6, 3), torch.randn(6, 2)
+    target, t, eps = torch.randn(6, 1) * 10 + 100, torch.randint(0, 10, (6,)), torch.randn(6, 1)
+
+    def loss_and_grads(critic, weight):
+        critic.location_regression = weight
+        if path == "critic":
+            loss = critic.denoising_loss(obs, act, target, t=t, noise=eps, update_normalizer=False).sum()
+            params = dict(critic.denoiser.named_parameters())
+        else:
+            stacked = TensorDict.from_module(critic.denoiser).data.expand(1).clone().requires_grad_(True)
+            loss = ensemble_denoising_loss(critic, stacked, obs, act, target, t=t.unsqueeze(0), noise=eps.unsqueeze(0)).sum()
+            params = {".".join(k): v for k, v in stacked.items(True, True)}
+        grads = torch.autograd.grad(loss, list(params.values()), allow_unused=True)
+        critic.location_regression = 0.5
+        return loss, {k: torch.zeros_like(p) if g is None else g for (k, p), g in zip(params.items(), grads)}
+
+    loss, grads = loss_and_grads(critics[False], 0.5)
+    loss_detached, grads_detached = loss_and_grads(critics[True], 0.5)
+    torch.testing.assert_close(loss_detached, loss)
+    _, eq10_only = loss_and_grads(critics[True], 1e-12)  # (0 would turn the term off, not the detach)
+    for name, grad in eq10_only.items():
+        if name.startswith("location_net"):
+            assert grad.abs().max() < 1e-9, name  # eq. 10 does not reach m(s, a)
+            assert grads[name].abs().sum() > 0, name  # it does without the detach
+        elif grads[name].abs().sum() > 0:
+            torch.testing.assert_close(grads_detached[name], grads[name])  # the residual net learns as before
+    with pytest.raises(ValueError, match="detach_location=True needs location_regression > 0"):
+        DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), detach_location=True)
 
 
 def test_location_regression_makes_the_location_the_conditional_mean():

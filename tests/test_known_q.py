@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_vdrl.known_q import MDPS, LinearQuadraticMDP, PolicyEvaluation, SelfLoopChain
+from torchrl_vdrl.known_q import MDPS, LinearQuadraticMDP, PolicyEvaluation, SelfLoopChain, _curvature_ratio
 
 
 @pytest.mark.parametrize("name", list(MDPS))
@@ -64,3 +64,22 @@ def test_sampled_mean_estimates_the_value_it_is_trained_on(mdp, previous_below):
     final = run.run(400, 400)[-1]
     assert abs(final["default"]["relative_bias"]) < 0.07
     assert final["previous"]["relative_bias"] < previous_below
+
+
+@pytest.mark.parametrize("name", sorted(MDPS))
+def test_curvature_ratio_is_one_for_the_true_q_and_scales_with_the_concavity(name):
+    mdp = MDPS[name]()
+    observation, action = mdp.grid()
+    assert _curvature_ratio(mdp.q, mdp, observation, action) == pytest.approx(1.0, abs=1e-3)
+    doubled = lambda o, a: 2 * mdp.q(o, a) + o.sum(-1)  # twice the curvature; a term without a adds none
+    assert _curvature_ratio(doubled, mdp, observation, action) == pytest.approx(2.0, abs=2e-3)
+
+
+def test_diffusion_curvature_uses_common_random_numbers():
+    """The untrained critic samples N(0, 1) around the normaliser's mean whatever the action (zero-initialised
+    output layers): on the same chain noise at a - h, a, a + h its second difference is exactly 0, where fresh
+    noise per call would give ~spread / h^2 = 100x the true curvature. One update makes it depend on a."""
+    run = PolicyEvaluation(SelfLoopChain(num_states=4), {"vdrl": {}}, num_cells=(16, 16), batch_size=32, seed=0)
+    assert run.measure()["vdrl"]["curvature"] == 0.0
+    run.run(20, 20)
+    assert run.measure()["vdrl"]["curvature"] != 0.0

@@ -53,7 +53,8 @@ def validate_config(cfg: Any) -> None:
     _check(cfg, "env.label", lambda v: isinstance(v, str) and v != "" and "/" not in v, "a non-empty name without '/'")
     _check(cfg, "seed", _integer, "an integer")
     _check(cfg, "resume", lambda v: v is None or (isinstance(v, str) and v != ""), "null or a run directory")
-    for key in ("compile", "cudagraphs", "replay_buffer.on_disk", "diffusion.normalize_returns", "diffusion.location_head"):
+    for key in ("compile", "cudagraphs", "replay_buffer.on_disk", "diffusion.normalize_returns", "diffusion.location_head",
+                "diffusion.detach_location"):
         _check(cfg, key, lambda v: isinstance(v, bool), "true or false")
     _check(cfg, "debug.nan_reward_at_frame", lambda v: v is None or (_integer(v) and v >= 0), "null or an integer >= 0")
     _check(cfg, "device", _device, "'auto', 'cpu', 'cuda' or 'cuda:<index>', and CUDA must be present for cuda")
@@ -77,6 +78,11 @@ def validate_config(cfg: Any) -> None:
         raise ConfigError(
             f"diffusion.location_regression={cfg.diffusion.location_regression!r} needs diffusion.location_head=true "
             "(it is a loss on the location head); set it to 0 without one."
+        )
+    if cfg.diffusion.detach_location and not cfg.diffusion.location_regression:
+        raise ConfigError(
+            "diffusion.detach_location=true needs diffusion.location_regression > 0 (the location head would learn "
+            "from nothing); set a weight or leave it false."
         )
     _check(cfg, "diffusion.normalizer_momentum", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
     _check(cfg, "diffusion.time_embed_dim", lambda v: _integer(v) and v >= 2 and v % 2 == 0, "an even integer >= 2")

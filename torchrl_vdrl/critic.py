@@ -59,6 +59,10 @@ class DiffusionCritic(TensorDictModuleBase):
             identify m: any m is optimal once the residual net compensates, so the term only picks, among
             the eq. 10 optima, the one whose location is the conditional mean of the (normalised) target.
             Paper-silent, ours; measured on the known-Q MDPs (see the README).
+        detach_location: eq. 10's gradient does not reach the location head: m(s, a) learns from the location
+            regression alone (a regression critic of the normalised target, as SAC's Q is) and the DDPM learns
+            the target's distribution around it, the chain on u = y - m(s, a) as before. Needs
+            ``location_regression > 0``. Paper-silent, ours (off by default).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -82,6 +86,7 @@ class DiffusionCritic(TensorDictModuleBase):
         normalizer: ReturnNormalizer | None = None,
         clip_denoised: float | None = 5.0,
         location_regression: float = 0.0,
+        detach_location: bool = False,
     ) -> None:
         super().__init__()
         if len(in_keys) != 2:
@@ -97,6 +102,10 @@ class DiffusionCritic(TensorDictModuleBase):
                 f"location_regression={location_regression!r} needs a denoiser with a location head "
                 "(DenoisingMLP(location_head=True)); use 0 without one."
             )
+        if detach_location and not location_regression:
+            raise ValueError(
+                "detach_location=True needs location_regression > 0: the location head would learn from nothing."
+            )
         self.in_keys = list(in_keys)
         self.out_keys = list(out_keys)
         self.denoiser = denoiser
@@ -104,6 +113,7 @@ class DiffusionCritic(TensorDictModuleBase):
         self.normalizer = ReturnNormalizer() if normalizer is None else normalizer
         self.clip_denoised = clip_denoised
         self.location_regression = float(location_regression)
+        self.detach_location = bool(detach_location)
 
     @property
     def num_steps(self) -> int:
@@ -201,16 +211,22 @@ class DiffusionCritic(TensorDictModuleBase):
         if update_normalizer and self.training:
             self.normalizer.update_(target_return)
         y = self.normalizer.normalize(target_return.detach())
-        location = self.denoiser.location(observation, action)
-        if location is not None:
-            y = y - location  # the chain's variable is u = y - m(s, a)
+        u, chain_u = self.centre(y, self.denoiser.location(observation, action))
         if t is None:
             t = torch.randint(0, self.num_steps, y.shape[:-1], device=y.device)
         if noise is None:
             noise = torch.randn_like(y)
-        x_t = self.schedule.q_sample(y, t.unsqueeze(-1), noise)
+        x_t = self.schedule.q_sample(chain_u, t.unsqueeze(-1), noise)
         residual = self.denoiser(x_t, t, observation, action)
-        return self.loss_terms((self.noise_prediction(x_t, t.unsqueeze(-1), residual) - noise).square().sum(-1), y)
+        return self.loss_terms((self.noise_prediction(x_t, t.unsqueeze(-1), residual) - noise).square().sum(-1), u)
+
+    def centre(self, y: torch.Tensor, location: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The normalised target around the location, twice: ``u = y - m(s, a)`` for the location regression, and
+        the variable eq. 10 noises (the same values; with ``detach_location`` without a gradient to m)."""
+        if location is None:
+            return y, y
+        u = y - location  # the chain's variable is u = y - m(s, a)
+        return u, (y - location.detach() if self.detach_location else u)
 
     def loss_terms(self, denoising: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Eq. 10's per-element term plus, with ``location_regression``, the location's squared error

@@ -204,16 +204,14 @@ def ensemble_denoising_loss(
     stacked = _StackedDenoisingMLP(critic.denoiser, params)
     flat_observation, flat_action = _flat(observation, action)
     y = critic.normalizer.normalize(target_return.detach()).reshape(n, 1, -1, 1)
-    location = stacked.location(flat_observation, flat_action)
-    if location is not None:
-        y = y - location  # the chain's variable is u = y - m(s, a) (see critic.py)
+    u, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action))  # u = y - m(s, a), see critic.py
     flat_t = t.reshape(n, 1, -1, 1)
     flat_noise = noise.reshape(n, 1, -1, 1)
-    x_t = critic.schedule.q_sample(y, flat_t, flat_noise)
+    x_t = critic.schedule.q_sample(chain_u, flat_t, flat_noise)
     steps = torch.arange(critic.num_steps, device=observation.device)
     table = stacked.time_table(steps)  # [N, T, W]
     time_features = torch.gather(table, 1, t.reshape(n, -1, 1).expand(-1, -1, table.shape[-1]))
     features = stacked.condition(flat_observation, flat_action) + time_features.unsqueeze(1)
     residual = stacked.denoise(x_t, features)
-    error = critic.loss_terms((critic.noise_prediction(x_t, flat_t, residual) - flat_noise).square().sum(-1), y)
+    error = critic.loss_terms((critic.noise_prediction(x_t, flat_t, residual) - flat_noise).square().sum(-1), u)
     return error.view(n, *batch)

@@ -172,6 +172,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
         normalizer=ReturnNormalizer(momentum=diffusion.normalizer_momentum, enabled=diffusion.normalize_returns),
         clip_denoised=diffusion.clip_denoised,
         location_regression=diffusion.location_regression,
+        detach_location=diffusion.detach_location,
     )
     return critic.to(device)
 

@@ -7,7 +7,9 @@ evaluated, and Q^pi(s, a), dQ^pi/da and, for the stochastic one, the whole retur
 
 - :class:`LinearQuadraticMDP`: x' = A x + B a, r = -(|x|^2 + rho a^2), a linear policy, a finite horizon
   H with the steps to go in the observation (so episodes terminate and there is no self-loop: the MDP a
-  regression critic gets within 2% of). Q from the backward Riccati recursion.
+  regression critic gets within 2% of). Q from the backward Riccati recursion. Under a Gaussian policy
+  (``linear_quadratic_noisy_policy``, std 0.4) the return has a spread and the critic is trained through the
+  transient a learning actor sees, where its curvature in a is what matters (``curvature``).
 - :class:`SelfLoopChain`: n states on a line, each steps to the next, the last loops on itself with
   reward 1: the worst case for compounding, V = 1 / (1 - gamma) = 100 at the loop. Under a Gaussian
   policy (``self_loop_chain_noisy_policy``) the return has a spread, as under any stochastic actor.
@@ -281,6 +283,7 @@ MDPS: dict[str, Callable[[], KnownQMDP]] = {
     "linear_quadratic": LinearQuadraticMDP,
     "self_loop_chain": SelfLoopChain,
     "self_loop_chain_noisy_policy": partial(SelfLoopChain, policy_std=0.5),
+    "linear_quadratic_noisy_policy": partial(LinearQuadraticMDP, policy_std=0.4),
     "bimodal_chain": BimodalChain,
 }
 
@@ -326,6 +329,23 @@ def _relative_gradient_error(q: Callable, mdp: KnownQMDP, observation: torch.Ten
     return ((grad - true).abs().mean() / true.abs().mean()).item()
 
 
+def _curvature_ratio(q: Callable, mdp: KnownQMDP, observation: torch.Tensor, action: torch.Tensor, step: float = 0.1) -> float:
+    """mean d^2 Q_est / da^2 over mean d^2 Q / da^2 on (at most 512 points of) the grid: 1 is right, above 1 too
+    concave (a Gaussian actor's width falls as the critic's curvature grows, so this is what narrows it).
+
+    Central second differences of step ``step`` along each action dimension, on grid actions that stay inside the
+    data's [-1, 1]; ``q`` must be deterministic across its three calls (common random numbers for a sampler)."""
+    stride = max(1, observation.shape[0] // 512)
+    observation, action = observation[::stride], action[::stride]
+
+    def second_difference(f: Callable) -> torch.Tensor:
+        unit = torch.eye(action.shape[-1], dtype=action.dtype) * step
+        return torch.stack([(f(observation, action + e) - 2 * f(observation, action) + f(observation, action - e))
+                            for e in unit]).mean(0) / step**2
+
+    return (second_difference(q).mean() / second_difference(mdp.q).mean()).item()
+
+
 @dataclass
 class _Trained:
     loss: nn.Module
@@ -368,7 +388,7 @@ class PolicyEvaluation:
         >>> figures["step"], sorted(figures)
         (1, ['regression', 'step', 'vdrl'])
         >>> sorted(figures["vdrl"])
-        ['bias', 'grad_error', 'mae', 'pessimism', 'relative_bias', 'residual', 'spread']
+        ['bias', 'curvature', 'grad_error', 'mae', 'pessimism', 'relative_bias', 'residual', 'spread']
     """
 
     def __init__(
@@ -419,7 +439,8 @@ class PolicyEvaluation:
 
     def measure(self) -> dict[str, dict[str, float]]:
         """Per critic: ``bias`` and ``mae`` of Q_est - Q on the grid, ``relative_bias`` (bias / mean |Q|),
-        ``grad_error`` (relative error of dQ_est/da), ``pessimism`` (E[min_i] - E[mean_i] of the target
+        ``grad_error`` (relative error of dQ_est/da), ``curvature`` (the estimate's mean d^2/da^2 over the true
+        one: 1 is right, above 1 too concave, which narrows a Gaussian actor), ``pessimism`` (E[min_i] - E[mean_i] of the target
         critics' values at the probe's next states). Diffusion critics add ``spread`` (std of the samples at
         a grid point, averaged), ``residual`` (E[Z(s, a)] - E[y(s, a)] on the probe batch: how far the
         sampled mean sits from the mean of its own targets, per backup) and, where the return is random,
@@ -450,6 +471,7 @@ class PolicyEvaluation:
         return {
             **self._errors(estimate, scale),
             "grad_error": _relative_gradient_error(lambda o, a: _twin_q(loss, params, o, a).min(0).values, self.mdp, observation, action),
+            "curvature": _curvature_ratio(lambda o, a: _twin_q(loss, params, o, a).min(0).values, self.mdp, observation, action),
             "pessimism": (next_q.min(0).values - next_q.mean(0)).mean().item(),
         }
 
@@ -473,6 +495,7 @@ class PolicyEvaluation:
             "grad_error": _relative_gradient_error(
                 lambda o, a: ensemble_sample(loss.critic, params, o, a, k, coupling=loss.coupling).mean(1).min(0).values[..., 0],
                 self.mdp, observation, action),
+            "curvature": self._diffusion_curvature(loss, params, observation, action),
             "pessimism": (next_z.min(0).values - next_z.mean(0)).mean().item(),
             "spread": samples.std(1).mean().item(),
             "residual": (probe_z[..., 0] - torch.stack(targets).mean(0)).mean().item(),
@@ -481,6 +504,20 @@ class PolicyEvaluation:
         if atoms is not None:
             out.update(_shape(samples[0], atoms, self.mdp.bootstraps(observation)))
         return out
+
+
+    def _diffusion_curvature(self, loss: VDRLLoss, params: TensorDictBase, observation, action) -> float:
+        """The curvature ratio of the estimate the actor differentiates (min over critics of the sample mean), on
+        common random numbers: one draw of every chain's noise, reused at a - h, a and a + h."""
+        n, stride = params.batch_size[0], max(1, observation.shape[0] // 512)
+        noise = torch.randn(n, loss.critic.num_steps, self.num_samples, observation[::stride].shape[0], 1)
+        if loss.coupling == "shared":
+            noise = noise[:1].expand_as(noise)
+        with torch.no_grad():
+            return _curvature_ratio(
+                lambda o, a: ensemble_sample(loss.critic, params, o, a, self.num_samples, noise=noise,
+                                             coupling=loss.coupling).mean(1).min(0).values[..., 0],
+                self.mdp, observation, action)
 
 
 def _shape(samples: torch.Tensor, atoms: torch.Tensor, keep: torch.Tensor) -> dict[str, float]:
