@@ -4,13 +4,14 @@
     python benchmarks/policy_evaluation.py --seeds 0 --variants default mean no_location independent previous
     python benchmarks/policy_evaluation.py --mdps bimodal_chain --updates-scale 0.25 --out /tmp/pe
 
-On each MDP of ``torchrl_vdrl.known_q`` (linear-quadratic with a horizon, under a deterministic and under a Gaussian policy, a chain with a self-loop under a
-deterministic and under a Gaussian policy, a chain whose last reward is a fair coin), the VDRL critics of every ``--variants`` entry and a regression twin critic (TorchRL's
-``TD3Loss``: clipped double Q, L2, the same 2x256 Mish nets) are trained through their real value losses on the
-*same* batches of off-policy transitions, evaluating a fixed policy. Printed and plotted over updates: the bias
-and mean absolute error of Q_est on a grid, the per-backup residual E[Z(s, a)] - E[y(s, a)], the sample spread,
-the action-gradient error, the curvature in a against the true one (what sets a Gaussian actor's width), the min-of-samples pessimism E[min] - E[mean] of the targets, and, on the coin chain,
-the mass at each of the two true return atoms. At the end, every figure is checked against the targets of
+On each MDP of ``torchrl_vdrl.known_q`` (linear-quadratic with a horizon and a chain with a self-loop, each under a
+deterministic and under a Gaussian policy, and a chain whose last reward is a fair coin), the VDRL critics of every
+``--variants`` entry and a regression twin critic (TorchRL's ``TD3Loss``: clipped double Q, L2, the same 2x256 Mish
+nets) are trained through their real value losses on the *same* batches of off-policy transitions, evaluating a
+fixed policy. Printed and plotted over updates: the bias and mean absolute error of Q_est on a grid, the per-backup
+residual E[Z(s, a)] - E[y(s, a)], the sample spread, the action-gradient error, the curvature in a against the true
+one (what sets a Gaussian actor's width), the min-of-samples pessimism E[min] - E[mean] of the targets, and, on the
+coin chain, the mass at each of the two true return atoms. At the end, every figure is checked against the targets of
 issue #10 (``TARGETS`` below). Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
 ``<out>/report.md`` and ``<out>/*.png``.
 """

@@ -320,27 +320,34 @@ def _twin_q(loss: TD3Loss, params: TensorDictBase, observation: torch.Tensor, ac
     return q_network_values(loss, observation, action, params).squeeze(-1)
 
 
-def _relative_gradient_error(q: Callable, mdp: KnownQMDP, observation: torch.Tensor, action: torch.Tensor) -> float:
-    """mean |dQ_est/da - dQ/da| / mean |dQ/da| on (at most 512 evenly spaced points of) the grid."""
+def _scored_points(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """At most 512 evenly spaced points of the grid, where the action derivatives are scored (idempotent)."""
     stride = max(1, observation.shape[0] // 512)
-    observation, action = observation[::stride], action[::stride].clone().requires_grad_(True)
+    return observation[::stride], action[::stride]
+
+
+def _relative_gradient_error(q: Callable, mdp: KnownQMDP, observation: torch.Tensor, action: torch.Tensor) -> float:
+    """mean |dQ_est/da - dQ/da| / mean |dQ/da| on the grid's scored points."""
+    observation, action = _scored_points(observation, action)
+    action = action.clone().requires_grad_(True)
     (grad,) = torch.autograd.grad(q(observation, action).sum(), action)
     true = mdp.dq_da(observation, action.detach())
     return ((grad - true).abs().mean() / true.abs().mean()).item()
 
 
-def _curvature_ratio(q: Callable, mdp: KnownQMDP, observation: torch.Tensor, action: torch.Tensor, step: float = 0.1) -> float:
-    """mean d^2 Q_est / da^2 over mean d^2 Q / da^2 on (at most 512 points of) the grid: 1 is right, above 1 too
-    concave (a Gaussian actor's width falls as the critic's curvature grows, so this is what narrows it).
+def _curvature_ratio(q: Callable, mdp: KnownQMDP, observation: torch.Tensor, action: torch.Tensor,
+                     step: float = 0.1) -> float:
+    """mean d^2 Q_est / da^2 over mean d^2 Q / da^2 on the grid's scored points: 1 is right, above 1 too concave
+    (a Gaussian actor's width falls as the critic's curvature grows, so this is what narrows it).
 
     Central second differences of step ``step`` along each action dimension, on grid actions that stay inside the
-    data's [-1, 1]; ``q`` must be deterministic across its three calls (common random numbers for a sampler)."""
-    stride = max(1, observation.shape[0] // 512)
-    observation, action = observation[::stride], action[::stride]
+    data's [-1, 1]; ``q`` must be deterministic across its calls (common random numbers for a sampler)."""
+    observation, action = _scored_points(observation, action)
 
     def second_difference(f: Callable) -> torch.Tensor:
+        centre = 2 * f(observation, action)
         unit = torch.eye(action.shape[-1], dtype=action.dtype) * step
-        return torch.stack([(f(observation, action + e) - 2 * f(observation, action) + f(observation, action - e))
+        return torch.stack([f(observation, action + e) - centre + f(observation, action - e)
                             for e in unit]).mean(0) / step**2
 
     return (second_difference(q).mean() / second_difference(mdp.q).mean()).item()
@@ -440,8 +447,8 @@ class PolicyEvaluation:
     def measure(self) -> dict[str, dict[str, float]]:
         """Per critic: ``bias`` and ``mae`` of Q_est - Q on the grid, ``relative_bias`` (bias / mean |Q|),
         ``grad_error`` (relative error of dQ_est/da), ``curvature`` (the estimate's mean d^2/da^2 over the true
-        one: 1 is right, above 1 too concave, which narrows a Gaussian actor), ``pessimism`` (E[min_i] - E[mean_i] of the target
-        critics' values at the probe's next states). Diffusion critics add ``spread`` (std of the samples at
+        one: 1 is right, above 1 too concave, which narrows a Gaussian actor), ``pessimism`` (E[min_i] -
+        E[mean_i] of the target critics' values at the probe's next states). Diffusion critics add ``spread`` (std of the samples at
         a grid point, averaged), ``residual`` (E[Z(s, a)] - E[y(s, a)] on the probe batch: how far the
         sampled mean sits from the mean of its own targets, per backup) and, where the return is random,
         ``mode_low``, ``mode_high``, ``between`` (the mass within a quarter gap of each atom, and elsewhere)
@@ -509,8 +516,8 @@ class PolicyEvaluation:
     def _diffusion_curvature(self, loss: VDRLLoss, params: TensorDictBase, observation, action) -> float:
         """The curvature ratio of the estimate the actor differentiates (min over critics of the sample mean), on
         common random numbers: one draw of every chain's noise, reused at a - h, a and a + h."""
-        n, stride = params.batch_size[0], max(1, observation.shape[0] // 512)
-        noise = torch.randn(n, loss.critic.num_steps, self.num_samples, observation[::stride].shape[0], 1)
+        observation, action = _scored_points(observation, action)
+        noise = torch.randn(params.batch_size[0], loss.critic.num_steps, self.num_samples, observation.shape[0], 1)
         if loss.coupling == "shared":
             noise = noise[:1].expand_as(noise)
         with torch.no_grad():
