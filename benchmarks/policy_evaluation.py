@@ -8,10 +8,11 @@ On each MDP of ``torchrl_vdrl.known_q`` (linear-quadratic with a horizon and a c
 deterministic and under a Gaussian policy, and a chain whose last reward is a fair coin), the VDRL critics of every
 ``--variants`` entry and a regression twin critic (TorchRL's ``TD3Loss``: clipped double Q, L2, the same 2x256 Mish
 nets) are trained through their real value losses on the *same* batches of off-policy transitions, evaluating a
-fixed policy. Printed and plotted over updates: the bias and mean absolute error of Q_est on a grid, the per-backup
-residual E[Z(s, a)] - E[y(s, a)], the sample spread, the action-gradient error, the curvature in a against the true
-one (what sets a Gaussian actor's width), the min-of-samples pessimism E[min] - E[mean] of the targets, and, on the
-coin chain, the mass at each of the two true return atoms. At the end, every figure is checked against the targets of
+fixed policy, beside a supervised control (the same MLP regressed on the true Q of each batch). Printed and plotted
+over updates: the bias and mean absolute error of Q_est on a grid, the per-backup residual E[Z(s, a)] - E[y(s, a)],
+the sample spread, the action-gradient error, the curvature in a against the true one (what sets a Gaussian actor's
+width), the min-of-samples pessimism E[min] - E[mean] of the targets, and, on the coin chain, the mass at each of the
+two true return atoms. At the end, every figure is checked against the targets of
 issue #10 (``TARGETS`` below). Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
 ``<out>/report.md`` and ``<out>/*.png``.
 """
@@ -63,6 +64,7 @@ VARIANTS = {
     "anchored": {"critic": {"location_regression": 1.0}},  # eq. 10 plus the location's squared error
     "targets8": {"loss": {"targets_per_transition": 8}},  # 8 eq. 11 targets per transition, each an eq. 10 term
     "target_samples8": {"loss": {"target_samples": 8}},  # each target critic's draw the mean of 8 (leaves eq. 11)
+    "location_init": {"denoiser": {"location_init": "default"}},  # m(s, a)'s output layer at PyTorch's init, not zero
 }
 # Issue #10's targets, mean over seeds, checked twice: on the final measurement, and on the *settled* estimate
 # (each seed's mean over the measurements of the run's last quarter), which a critic whose estimate fluctuates
@@ -96,19 +98,23 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
 
 
 def _final(results: list[dict], mdp: str, critic: str, key: str) -> list[float]:
-    return [r["history"][-1][critic][key] for r in results if r["mdp"] == mdp and key in r["history"][-1][critic]]
+    return [r["history"][-1][critic][key] for r in results
+            if r["mdp"] == mdp and key in r["history"][-1].get(critic, {})]
 
 
 def _settled(results: list[dict], mdp: str, critic: str, key: str) -> list[float]:
     """Per seed, the mean of ``key`` over the measurements of the run's last quarter."""
     values = []
     for r in results:
-        if r["mdp"] == mdp and key in r["history"][-1][critic]:
+        if r["mdp"] == mdp and key in r["history"][-1].get(critic, {}):
             start = 0.75 * r["history"][-1]["step"]
             values.append(statistics.fmean(h[critic][key] for h in r["history"] if h["step"] > start))
     return values
 
 
+# Beside the VDRL variants: the regression twin critic, and the supervised control (the same MLP regressed on the
+# true Q: a fitting transient of the network itself, such as the curvature overshoot, shows there too).
+BASELINES = ("regression", "supervised")
 COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "grad_error", "curvature", "mode_low", "mode_high", "between"]
 
 
@@ -121,7 +127,9 @@ def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
         header = [*COLUMNS, "settled relative_bias"]
         lines += [f"\n### {mdp} ({len(seeds)} seeds, {first['history'][-1]['step']} updates, tau {first['tau']})\n",
                   "| critic | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
-        for critic in [*variants, "regression"]:
+        for critic in [*variants, *BASELINES]:
+            if not _final(results, mdp, critic, "relative_bias"):
+                continue  # a baseline the stored runs predate
             cells = []
             for values in [*(_final(results, mdp, critic, key) for key in COLUMNS), _settled(results, mdp, critic, "relative_bias")]:
                 cells.append("" if not values else "{:+.3f} ± {:.3f}".format(*_mean_std(values)))
@@ -163,8 +171,8 @@ def plot(results: list[dict], variants: list[str], out: Path) -> list[Path]:
         runs = [r for r in results if r["mdp"] == mdp]
         fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
         for ax, (key, title) in zip(axes, panels):
-            for critic in [*variants, "regression"]:
-                if key not in runs[0]["history"][-1][critic]:
+            for critic in [*variants, *BASELINES]:
+                if key not in runs[0]["history"][-1].get(critic, {}):
                     continue
                 steps = [h["step"] for h in runs[0]["history"]]
                 curves = [[h[critic][key] for h in r["history"]] for r in runs]

@@ -39,6 +39,7 @@ diffusion:
   schedule: cosine             # paper: cosine (linear and vp for the Figure 2 ablation)
   time_embed_dim: 16           # ours (Diffusion-QL)
   location_head: true          # ours: the denoiser is centred on a learned location m(s, a)
+  location_init: zero          # ours: m(s, a)'s output layer at zero (or default: PyTorch's init)
   location_regression: 0.0     # ours: weight of (y - m(s, a))^2 added to eq. 10 (0: eq. 10 alone)
   detach_location: false       # ours: m(s, a) learns from the location regression alone, not from eq. 10
   clip_denoised: 5.0           # ours: clamp of the predicted x_0, in target standard deviations

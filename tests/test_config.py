@@ -48,6 +48,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.location_regression=-0.5", "diffusion.location_regression"),
         ("diffusion.location_regression=[1]", "diffusion.location_regression"),
         ("diffusion.detach_location=1", "diffusion.detach_location"),
+        ("diffusion.location_init=normal", "diffusion.location_init"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         ("algo.policy_delay=0", "algo.policy_delay"),

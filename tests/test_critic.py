@@ -59,6 +59,26 @@ def test_location_head_shifts_the_samples_and_centres_the_loss():
     assert without.denoiser.location(obs, act) is None
 
 
+@pytest.mark.parametrize("location_init", ["zero", "default"])
+def test_location_init_sets_the_locations_start_and_whether_its_hidden_layers_learn_at_once(location_init):
+    """"zero": m(s, a) = 0 at start and eq. 10's first gradient reaches only m's output layer (a zero layer
+    passes none back); "default": m starts non-zero and the first gradient reaches every layer of m. The
+    residual net starts at zero output either way (the prior of critic.py), and a reset keeps the choice."""
+    torch.manual_seed(0)
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (16, 16), location_init=location_init), NoiseSchedule(10))
+    critic.denoiser.reset_parameters()
+    obs, act = torch.randn(8, 3), torch.randn(8, 2)
+    location = critic.denoiser.location(obs, act)
+    assert (location.abs().max() == 0) == (location_init == "zero")
+    assert critic.denoiser.body[-1].weight.abs().max() == 0
+    critic.denoising_loss(obs, act, torch.randn(8, 1) + 3.0).sum().backward()
+    head = critic.denoiser.location_net
+    assert head[-1].weight.grad.abs().max() > 0
+    assert (head[0].weight.grad.abs().max() > 0) == (location_init == "default")
+    with pytest.raises(ValueError, match="location_init must be one of .*'zero', 'default'.*got 'normal'"):
+        DenoisingMLP(3, 2, location_init="normal")
+
+
 def test_location_regression_adds_the_locations_squared_error_and_trains_only_the_location():
     """Eq. 10 plus w (y - m(s, a))^2, per element; the added term's gradient reaches the location head and
     nothing else, and w = 0 leaves eq. 10 alone."""

@@ -83,3 +83,17 @@ def test_diffusion_curvature_uses_common_random_numbers():
     assert run.measure()["vdrl"]["curvature"] == 0.0
     run.run(20, 20)
     assert run.measure()["vdrl"]["curvature"] != 0.0
+
+
+def test_supervised_control_fits_the_true_q_on_the_same_batches():
+    """The control regresses the true Q of each batch: its error falls far below its untrained error (which is
+    about mean |Q|), and it is scored with the critics' own figures; it is a name the variants cannot take."""
+    run = PolicyEvaluation(LinearQuadraticMDP(), {}, num_cells=(64, 64), batch_size=128, seed=0, lr=3e-3)
+    before = run.measure()["supervised"]
+    assert sorted(before) == ["bias", "curvature", "grad_error", "mae", "relative_bias"]
+    run.run(600, 600)
+    after = run.measure()["supervised"]
+    assert after["mae"] < 0.1 * before["mae"]
+    assert abs(after["relative_bias"]) < 0.03
+    with pytest.raises(ValueError, match="'supervised' names a baseline"):
+        PolicyEvaluation(LinearQuadraticMDP(), {"supervised": {}})

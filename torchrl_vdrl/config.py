@@ -9,6 +9,7 @@ from __future__ import annotations
 from numbers import Number
 from typing import Any
 
+from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
 from .loss import ACTOR_CRITICS
 from .schedule import SCHEDULE_KINDS
@@ -72,6 +73,7 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, key, lambda v: _number(v) and v > 0, "a number > 0")
     _check(cfg, "diffusion.steps", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     _check(cfg, "diffusion.schedule", lambda v: v in SCHEDULE_KINDS, f"one of {SCHEDULE_KINDS}")
+    _check(cfg, "diffusion.location_init", lambda v: v in LOCATION_INITS, f"one of {LOCATION_INITS}")
     _check(cfg, "diffusion.clip_denoised", lambda v: v is None or (_number(v) and v > 0), "a number > 0 or null")
     _check(cfg, "diffusion.location_regression", lambda v: _number(v) and v >= 0, "a number >= 0")
     if cfg.diffusion.location_regression and not cfg.diffusion.location_head:

@@ -41,6 +41,9 @@ class SinusoidalTimeEmbedding(nn.Module):
         return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
+LOCATION_INITS = ("zero", "default")
+
+
 class DenoisingMLP(nn.Module):
     """eps_theta(x_t, t, s, a): predicts the noise that was added to a (normalised) return sample.
 
@@ -51,9 +54,11 @@ class DenoisingMLP(nn.Module):
         activation: the hidden activation class; the paper uses Mish for the value networks. The default
             is :class:`torchrl_vdrl.activations.Mish`, ``nn.Mish`` computed through one exponential.
         time_embed_dim: size of the sinusoidal embedding of t (Diffusion-QL uses 16).
-        location_head: give the denoiser a location m(s, a), an MLP of (s, a) alone with the same cells
-            (output layer zero at start), around which it denoises (see :class:`DiffusionCritic`).
-            ``False``: the plain conditional MLP.
+        location_head: give the denoiser a location m(s, a), an MLP of (s, a) alone with the same cells,
+            around which it denoises (see :class:`DiffusionCritic`). ``False``: the plain conditional MLP.
+        location_init: how m(s, a)'s output layer starts: ``"zero"`` (an untrained critic is centred on the
+            normaliser's mean) or ``"default"`` (PyTorch's default init, as every other layer, so that m's
+            hidden layers get a gradient from the first update).
 
     Examples:
         >>> net = DenoisingMLP(observation_dim=3, action_dim=2)
@@ -70,8 +75,12 @@ class DenoisingMLP(nn.Module):
         activation: type[nn.Module] = Mish,
         time_embed_dim: int = 16,
         location_head: bool = True,
+        location_init: str = "zero",
     ) -> None:
         super().__init__()
+        if location_init not in LOCATION_INITS:
+            raise ValueError(f"location_init must be one of {LOCATION_INITS}, got {location_init!r}.")
+        self.location_init = location_init
         for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
@@ -117,8 +126,11 @@ class DenoisingMLP(nn.Module):
             nn.init.uniform_(block, -bound, bound)
         # The output layer starts at zero: with DiffusionCritic's prior term an untrained critic samples
         # the standard normal in its normalised space instead of amplified noise (see critic.py).
-        # The location starts at zero too: the untrained critic is centred on the normaliser's mean.
-        outputs = [self.body[-1]] + ([self.location_net[-1]] if self.location_net is not None else [])
+        # The location starts at zero too unless asked otherwise: the untrained critic is centred on the
+        # normaliser's mean.
+        outputs = [self.body[-1]]
+        if self.location_net is not None and self.location_init == "zero":
+            outputs.append(self.location_net[-1])
         for output in outputs:
             nn.init.zeros_(output.weight)
             nn.init.zeros_(output.bias)

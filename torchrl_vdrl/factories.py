@@ -167,6 +167,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
             activation=activation_class(cfg.network.critic_activation),
             time_embed_dim=diffusion.time_embed_dim,
             location_head=diffusion.location_head,
+            location_init=diffusion.location_init,
         ),
         NoiseSchedule(diffusion.steps, diffusion.schedule),
         normalizer=ReturnNormalizer(momentum=diffusion.normalizer_momentum, enabled=diffusion.normalize_returns),

@@ -19,7 +19,9 @@ evaluated, and Q^pi(s, a), dQ^pi/da and, for the stochastic one, the whole retur
 
 :class:`PolicyEvaluation` trains :class:`~torchrl_vdrl.VDRLLoss` critics (through ``value_loss``, the real
 eq. 10-11 path, with its ``SoftUpdate`` targets and return normaliser) and a clipped-double-Q regression
-critic (TorchRL's ``TD3Loss`` with an L2 loss and no target smoothing) on identical batches, and measures
+critic (TorchRL's ``TD3Loss`` with an L2 loss and no target smoothing) on identical batches, with a
+supervised control beside them (the same MLP regressed on the true Q^pi of each batch: what the network and
+the optimiser do when the answer is given, so that a fitting transient is not read as a TD error), and measures
 the figures ``benchmarks/policy_evaluation.py`` prints.
 """
 from __future__ import annotations
@@ -354,6 +356,25 @@ def _curvature_ratio(q: Callable, mdp: KnownQMDP, observation: torch.Tensor, act
 
 
 @dataclass
+class _Supervised:
+    """The supervised control: an MLP regressed (L2) on the true Q^pi(s, a) of each batch."""
+
+    net: nn.Module
+    optimizer: torch.optim.Optimizer
+    mdp: KnownQMDP
+
+    def q(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([observation, action], -1)).squeeze(-1)
+
+    def step(self, batch: TensorDict) -> None:
+        observation, action = batch["observation"], batch["action"]
+        loss = (self.q(observation, action) - self.mdp.q(observation, action)).square().mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+
+
+@dataclass
 class _Trained:
     loss: nn.Module
     optimizer: torch.optim.Optimizer
@@ -374,8 +395,9 @@ def _trained(loss: nn.Module, params: TensorDictBase, lr: float, tau: float) -> 
 
 
 class PolicyEvaluation:
-    """Critic-only training on a known-Q MDP: VDRL critics (one per variant) and the regression twin critic,
-    every one on the same batches, and the figures that tell whether each estimates the value it is trained on.
+    """Critic-only training on a known-Q MDP: VDRL critics (one per variant), the regression twin critic and
+    the supervised control (one MLP of the same cells regressed on the true Q), every one on the same batches,
+    and the figures that tell whether each estimates the value it is trained on.
 
     Args:
         mdp: the :class:`KnownQMDP`.
@@ -393,7 +415,7 @@ class PolicyEvaluation:
         >>> run.step()
         >>> figures = run.measure()
         >>> figures["step"], sorted(figures)
-        (1, ['regression', 'step', 'vdrl'])
+        (1, ['regression', 'step', 'supervised', 'vdrl'])
         >>> sorted(figures["vdrl"])
         ['bias', 'curvature', 'grad_error', 'mae', 'pessimism', 'relative_bias', 'residual', 'spread']
     """
@@ -410,8 +432,9 @@ class PolicyEvaluation:
         seed: int = 0,
         num_samples: int = 16,
     ) -> None:
-        if "regression" in variants:
-            raise ValueError("'regression' names the regression baseline; give the VDRL variants other names.")
+        for reserved in ("regression", "supervised"):
+            if reserved in variants:
+                raise ValueError(f"{reserved!r} names a baseline; give the VDRL variants other names.")
         self.mdp, self.batch_size, self.num_samples = mdp, batch_size, num_samples
         torch.manual_seed(seed)
         self.diffusion = {}
@@ -420,6 +443,11 @@ class PolicyEvaluation:
             self.diffusion[name] = _trained(loss, loss.value_network_params, lr, tau)
         regression = make_regression_loss(mdp, num_cells)
         self.regression = _trained(regression, regression.qvalue_network_params, lr, tau)
+        with torch.random.fork_rng():  # its initialisation leaves the stream of the critics' noise as it was
+            torch.manual_seed(seed + 3)
+            net = MLP(in_features=mdp.observation_dim + mdp.action_dim, out_features=1, num_cells=list(num_cells),
+                      activation_class=Mish)
+        self.supervised = _Supervised(net, torch.optim.Adam(net.parameters(), lr=lr), mdp)
         self.batches = torch.Generator().manual_seed(seed + 1)
         self.probe = mdp.sample(256, torch.Generator().manual_seed(seed + 2))
         self.grid = mdp.grid()
@@ -429,7 +457,7 @@ class PolicyEvaluation:
     def step(self) -> None:
         """One gradient step of every critic on one batch."""
         batch = self.mdp.sample(self.batch_size, self.batches)
-        for trained in (*self.diffusion.values(), self.regression):
+        for trained in (*self.diffusion.values(), self.regression, self.supervised):
             trained.step(batch)
         self.updates += 1
 
@@ -452,13 +480,22 @@ class PolicyEvaluation:
         a grid point, averaged), ``residual`` (E[Z(s, a)] - E[y(s, a)] on the probe batch: how far the
         sampled mean sits from the mean of its own targets, per backup) and, where the return is random,
         ``mode_low``, ``mode_high``, ``between`` (the mass within a quarter gap of each atom, and elsewhere)
-        and ``w1`` (Wasserstein-1 distance to the true distribution), on the states that bootstrap."""
+        and ``w1`` (Wasserstein-1 distance to the true distribution), on the states that bootstrap.
+        The supervised control has the first five (it has no targets).
+        """
         observation, action = self.grid
         scale = self.true_q.abs().mean().item()
         out = {}
         for name, trained in self.diffusion.items():
             out[name] = self._measure_diffusion(trained.loss, observation, action, scale)
         out["regression"] = self._measure_regression(self.regression.loss, observation, action, scale)
+        with torch.no_grad():
+            estimate = self.supervised.q(observation, action)
+        out["supervised"] = {
+            **self._errors(estimate, scale),
+            "grad_error": _relative_gradient_error(self.supervised.q, self.mdp, observation, action),
+            "curvature": _curvature_ratio(self.supervised.q, self.mdp, observation, action),
+        }
         out["step"] = self.updates
         return out
 
