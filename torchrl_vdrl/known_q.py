@@ -305,13 +305,16 @@ def make_diffusion_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256), *
     return VDRLLoss(mdp.policy(), net, entropy=False, gamma=mdp.gamma, check_finite=False, **(loss or {}))
 
 
+def _q_mlp(mdp: KnownQMDP, num_cells: Sequence[int]) -> MLP:
+    """Q(s, a) as an MLP of [s, a] with the critics' cells and Mish: the net of both baselines."""
+    return MLP(in_features=mdp.observation_dim + mdp.action_dim, out_features=1, num_cells=list(num_cells),
+               activation_class=Mish)
+
+
 def make_regression_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256)) -> TD3Loss:
     """The regression baseline: twin Q MLPs (same cells, Mish) with clipped double-Q targets and an L2 loss,
     TorchRL's ``TD3Loss`` with no target-policy smoothing (a stochastic evaluated policy draws its own noise)."""
-    qnet = ValueOperator(
-        MLP(in_features=mdp.observation_dim + mdp.action_dim, out_features=1, num_cells=list(num_cells), activation_class=Mish),
-        in_keys=["observation", "action"],
-    )
+    qnet = ValueOperator(_q_mlp(mdp, num_cells), in_keys=["observation", "action"])
     loss = TD3Loss(mdp.policy(), qnet, bounds=(-100.0, 100.0), policy_noise=0.0, noise_clip=0.0, loss_function="l2")
     loss.make_value_estimator(ValueEstimators.TD0, gamma=mdp.gamma)
     return loss
@@ -445,8 +448,7 @@ class PolicyEvaluation:
         self.regression = _trained(regression, regression.qvalue_network_params, lr, tau)
         with torch.random.fork_rng():  # its initialisation leaves the stream of the critics' noise as it was
             torch.manual_seed(seed + 3)
-            net = MLP(in_features=mdp.observation_dim + mdp.action_dim, out_features=1, num_cells=list(num_cells),
-                      activation_class=Mish)
+            net = _q_mlp(mdp, num_cells)
         self.supervised = _Supervised(net, torch.optim.Adam(net.parameters(), lr=lr), mdp)
         self.batches = torch.Generator().manual_seed(seed + 1)
         self.probe = mdp.sample(256, torch.Generator().manual_seed(seed + 2))
@@ -476,8 +478,8 @@ class PolicyEvaluation:
         """Per critic: ``bias`` and ``mae`` of Q_est - Q on the grid, ``relative_bias`` (bias / mean |Q|),
         ``grad_error`` (relative error of dQ_est/da), ``curvature`` (the estimate's mean d^2/da^2 over the true
         one: 1 is right, above 1 too concave, which narrows a Gaussian actor), ``pessimism`` (E[min_i] -
-        E[mean_i] of the target critics' values at the probe's next states). Diffusion critics add ``spread`` (std of the samples at
-        a grid point, averaged), ``residual`` (E[Z(s, a)] - E[y(s, a)] on the probe batch: how far the
+        E[mean_i] of the target critics' values at the probe's next states). Diffusion critics add ``spread``
+        (std of the samples at a grid point, averaged), ``residual`` (E[Z(s, a)] - E[y(s, a)] on the probe batch: how far the
         sampled mean sits from the mean of its own targets, per backup) and, where the return is random,
         ``mode_low``, ``mode_high``, ``between`` (the mass within a quarter gap of each atom, and elsewhere)
         and ``w1`` (Wasserstein-1 distance to the true distribution), on the states that bootstrap.
@@ -548,7 +550,6 @@ class PolicyEvaluation:
         if atoms is not None:
             out.update(_shape(samples[0], atoms, self.mdp.bootstraps(observation)))
         return out
-
 
     def _diffusion_curvature(self, loss: VDRLLoss, params: TensorDictBase, observation, action) -> float:
         """The curvature ratio of the estimate the actor differentiates (min over critics of the sample mean), on
