@@ -65,6 +65,11 @@ VARIANTS = {
     "targets8": {"loss": {"targets_per_transition": 8}},  # 8 eq. 11 targets per transition, each an eq. 10 term
     "target_samples8": {"loss": {"target_samples": 8}},  # each target critic's draw the mean of 8 (leaves eq. 11)
     "location_init": {"denoiser": {"location_init": "default"}},  # m(s, a)'s output layer at PyTorch's init, not zero
+    # m(s, a) regressed on eq. 11's bootstrap of the target critics' locations (DSAC-T's expected value), not on eq. 10
+    "expected": {"critic": {"location_regression": 1.0, "detach_location": True}, "loss": {"location_target": "expected"}},
+    "expected_w01": {"critic": {"location_regression": 0.1}, "loss": {"location_target": "expected"}},  # eq. 10 reaches m too
+    "anchored_expected": {"critic": {"location_regression": 1.0}, "loss": {"location_target": "expected"}},  # w = 1, eq. 10 on m
+    "detached": {"critic": {"location_regression": 1.0, "detach_location": True}},  # m regressed on eq. 11's sample alone
 }
 # Issue #10's targets, mean over seeds, checked twice: on the final measurement, and on the *settled* estimate
 # (each seed's mean over the measurements of the run's last quarter), which a critic whose estimate fluctuates

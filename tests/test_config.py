@@ -49,6 +49,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.location_regression=[1]", "diffusion.location_regression"),
         ("diffusion.detach_location=1", "diffusion.detach_location"),
         ("diffusion.location_init=normal", "diffusion.location_init"),
+        ("diffusion.location_target=mean", "diffusion.location_target"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         ("algo.policy_delay=0", "algo.policy_delay"),
@@ -85,6 +86,12 @@ def test_detach_location_without_a_location_regression_is_refused():
     with pytest.raises(ConfigError, match="diffusion.detach_location=true needs diffusion.location_regression > 0"):
         validate_config(config("diffusion.detach_location=true"))
     validate_config(config("diffusion.detach_location=true", "diffusion.location_regression=0.1"))  # accepted
+
+
+def test_expected_location_target_without_a_location_regression_is_refused():
+    with pytest.raises(ConfigError, match="diffusion.location_target=expected needs diffusion.location_regression > 0"):
+        validate_config(config("diffusion.location_target=expected"))
+    validate_config(config("diffusion.location_target=expected", "diffusion.location_regression=1.0"))  # accepted
 
 
 def test_location_regression_without_a_location_head_is_refused():

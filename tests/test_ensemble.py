@@ -5,7 +5,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
-from torchrl_vdrl.ensemble import ensemble_denoising_loss, ensemble_sample
+from torchrl_vdrl.ensemble import ensemble_denoising_loss, ensemble_location, ensemble_sample
 
 from .conftest import make_batch, make_tanh_actor
 
@@ -45,19 +45,40 @@ def test_batched_sample_matches_vmap_in_values_and_gradients(num_samples):
 
 
 @pytest.mark.parametrize("per_member", [False, True])
-def test_batched_denoising_loss_matches_vmap(per_member):
+@pytest.mark.parametrize("location_target", [False, True])
+def test_batched_denoising_loss_matches_vmap(per_member, location_target):
     critic, params = _members()
     obs, act = torch.randn(6, 3), torch.randn(6, 2)
     target = torch.randn(3, 6, 1) * 20 + 100 if per_member else torch.randn(6, 1) * 20 + 100
+    fitted = None
+    if location_target:  # the location regression on a target of its own
+        critic.location_regression = 0.5
+        fitted = target + torch.randn_like(target) * 5
     t, noise = torch.randint(0, 4, (3, 6)), torch.randn(3, 6, 1)
     results = []
     for reference in (False, True):
         out = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
-                                      noise=noise, reference=reference)
+                                      noise=noise, reference=reference, location_target=fitted)
         results.append((out, torch.autograd.grad(out.sum(), _leaves(params))))
     torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-5, atol=1e-5)
     for g_fast, g_ref in zip(results[0][1], results[1][1]):
         torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-5)
+
+
+def test_ensemble_location_is_every_members_denormalised_location():
+    critic, params = _members()
+    obs, act = torch.randn(5, 4, 3), torch.randn(5, 4, 2)
+    critic.normalizer.target_loc.sub_(7.0)  # the target statistics differ from the online ones
+    for target in (False, True):
+        out = ensemble_location(critic, params, obs, act, target=target)
+        assert out.shape == (3, 5, 4, 1)
+        for i in range(3):
+            with params[i].to_module(critic.denoiser):
+                expected = critic.normalizer.denormalize(critic.denoiser.location(obs, act), target=target)
+            torch.testing.assert_close(out[i], expected, rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="needs a denoiser with a location head"):
+        bare = DiffusionCritic(DenoisingMLP(3, 2, (16, 16), location_head=False), NoiseSchedule(4))
+        ensemble_location(bare, TensorDict.from_modules(bare.denoiser), obs, act)
 
 
 def test_fast_mish_loss_equals_nn_mish_loss():

@@ -8,7 +8,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type, set_exploratio
 from torchrl.modules import DiffusionActor
 from torchrl.objectives import SoftUpdate
 
-from torchrl_vdrl import VDRLLoss
+from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
 from torchrl_vdrl import loss as loss_module
 from torchrl_vdrl.ensemble import ensemble_sample
 
@@ -273,10 +273,10 @@ def test_short_training_loop_with_each_actor_kind(make_actor):
 
 
 # ------------------------------------------------------------------ the equations, term by term, through VDRLLoss
-def _perturbed_loss(**kwargs) -> VDRLLoss:
+def _perturbed_loss(critic=None, **kwargs) -> VDRLLoss:
     """A VDRLLoss whose online and target critics, online and target actors, and online and target return
     statistics all differ, with alpha = 0.5: a test can tell which of each the loss uses."""
-    loss = VDRLLoss(make_tanh_actor(), make_critic(), **kwargs)
+    loss = VDRLLoss(make_tanh_actor(), make_critic() if critic is None else critic, **kwargs)
     loss.return_normalizer.update_(torch.randn(64, 1) * 3 + 10)
     loss.return_normalizer.target_loc.sub_(4.0)
     loss.return_normalizer.target_var.mul_(2.0)
@@ -346,6 +346,92 @@ def test_online_target_policy_draws_the_next_action_from_the_current_policy():
     torch.testing.assert_close(info["target_return"], expected.squeeze(-1), rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="'behaviour'.*target.*online"):
         VDRLLoss(make_tanh_actor(), make_critic(), target_policy="behaviour")
+
+
+def _regressed_critic(detach: bool = True) -> DiffusionCritic:
+    return DiffusionCritic(DenoisingMLP(OBS_DIM, ACT_DIM, (32, 32)), NoiseSchedule(10), location_regression=0.5,
+                           detach_location=detach)
+
+
+def _spy_location_target(monkeypatch) -> dict:
+    seen = {}
+    real = loss_module.ensemble_denoising_loss
+
+    def spy(*args, location_target=None, **kwargs):
+        seen["location_target"] = None if location_target is None else location_target.clone()
+        return real(*args, location_target=location_target, **kwargs)
+
+    monkeypatch.setattr(loss_module, "ensemble_denoising_loss", spy)
+    return seen
+
+
+@pytest.mark.parametrize("selection", ["min", "mean"])
+def test_expected_location_target_is_eq_11_on_the_target_critics_locations(monkeypatch, selection):
+    # r + gamma (1 - term) (sel_i m_i(s', a') - alpha log pi'), with the same a' as eq. 11's sample and the target
+    # critics' locations de-normalised with the target statistics; eq. 11's sampled target is unchanged.
+    loss = _perturbed_loss(_regressed_critic(), selection=selection, location_target="expected")
+    data = _batch_with_terminals()
+    sampled = _expected_targets(loss, data, seed=3)
+    action, log_prob = _next_actions(loss, data["next", "observation"], loss.target_actor_network_params, seed=3)
+    locations = torch.stack([
+        loss.critic.normalizer.denormalize(loss.get_critic(i, target=True).denoiser.location(data["next", "observation"],
+                                                                                              action), target=True)
+        for i in range(2)
+    ])
+    locations = locations.min(0).values if selection == "min" else locations.mean(0)
+    alive = (~data["next", "terminated"]).float()
+    expected = data["next", "reward"] + 0.99 * alive * (locations - 0.5 * log_prob.unsqueeze(-1))
+    seen = _spy_location_target(monkeypatch)
+    torch.manual_seed(3)
+    _, info = loss.value_loss(data.clone())
+    torch.testing.assert_close(seen["location_target"], expected, rtol=1e-4, atol=1e-4)
+    sampled = sampled.min(0).values if selection == "min" else sampled.mean(0)
+    torch.testing.assert_close(info["target_return"], sampled.squeeze(-1), rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(seen["location_target"], sampled, atol=1e-2)  # the two targets differ here
+    torch.testing.assert_close(seen["location_target"][:4], data["next", "reward"][:4])  # terminal: the reward
+
+
+def test_expected_location_target_moves_only_the_locations_gradient(monkeypatch):
+    # Same draws, the two location targets: eq. 10's gradient (every parameter outside m(s, a)) is the same, and m's
+    # gradient is that of w (location target - m(s, a))^2 in the normalised space, summed over critics.
+    data = _batch_with_terminals()
+    seen = _spy_location_target(monkeypatch)
+
+    def gradients(location_target):
+        torch.manual_seed(0)
+        loss = _perturbed_loss(_regressed_critic(), location_target=location_target)
+        torch.manual_seed(7)
+        value, _ = loss.value_loss(data.clone())
+        value.backward()
+        return loss, seen.get("location_target"), _grads(loss.value_network_params)
+
+    _, _, sampled = gradients("sampled")
+    expected_loss, location_target, expected = gradients("expected")
+    for key in expected:
+        if key[0] != "location_net":
+            torch.testing.assert_close(expected[key], sampled[key], rtol=1e-5, atol=1e-6)
+    params = {k: v.detach().requires_grad_() for k, v in expected_loss.value_network_params.items(True, True)
+              if k[0] == "location_net"}
+    y = expected_loss.critic.normalizer.normalize(location_target)
+    hand = 0.0
+    for i in range(2):
+        member = expected_loss.get_critic(i).denoiser
+        layers = {".".join(k[1:]): v[i] for k, v in params.items()}
+        m = torch.func.functional_call(member.location_net, layers, (torch.cat([data["observation"], data["action"]], -1),))
+        hand = hand + 0.5 * (y - m).square().squeeze(-1).mean()
+    hand.backward()
+    moved = False
+    for key, param in params.items():
+        torch.testing.assert_close(expected[key], param.grad, rtol=1e-4, atol=1e-6)
+        moved |= not torch.allclose(expected[key], sampled[key], atol=1e-6)
+    assert moved  # the location target changes m's gradient
+
+
+def test_expected_location_target_needs_a_location_regression():
+    with pytest.raises(ValueError, match="location_target='expected' needs critics with location_regression > 0"):
+        VDRLLoss(make_tanh_actor(), make_critic(), location_target="expected")
+    with pytest.raises(ValueError, match="Unknown location_target 'mean'"):
+        VDRLLoss(make_tanh_actor(), _regressed_critic(), location_target="mean")
 
 
 def test_n_step_data_is_discounted_by_gamma_to_the_n(tmp_path):

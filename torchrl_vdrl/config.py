@@ -13,7 +13,7 @@ from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
 from .loss import ACTOR_CRITICS
 from .schedule import SCHEDULE_KINDS
-from .target import SELECTION_RULES, TARGET_POLICIES
+from .target import LOCATION_TARGETS, SELECTION_RULES, TARGET_POLICIES
 
 ALGORITHMS = ("vdrl", "sac", "td3", "tqc")
 
@@ -86,6 +86,13 @@ def validate_config(cfg: Any) -> None:
             "diffusion.detach_location=true needs diffusion.location_regression > 0 (the location head would learn "
             "from nothing); set a weight or leave it false."
         )
+    if "location_target" in cfg.diffusion:
+        _check(cfg, "diffusion.location_target", lambda v: v in LOCATION_TARGETS, f"one of {LOCATION_TARGETS}")
+        if cfg.diffusion.location_target == "expected" and not cfg.diffusion.location_regression:
+            raise ConfigError(
+                "diffusion.location_target=expected needs diffusion.location_regression > 0 (the location regression "
+                "is what fits it); set a weight or leave it sampled."
+            )
     _check(cfg, "diffusion.normalizer_momentum", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
     _check(cfg, "diffusion.time_embed_dim", lambda v: _integer(v) and v >= 2 and v % 2 == 0, "an even integer >= 2")
     _check(cfg, "algo.num_value_nets", lambda v: _integer(v) and v >= 1, "an integer >= 1")

@@ -58,7 +58,9 @@ class DiffusionCritic(TensorDictModuleBase):
             added to eq. 10 (0 gives eq. 10 alone; needs a denoiser with a location head). Eq. 10 does not
             identify m: any m is optimal once the residual net compensates, so the term only picks, among
             the eq. 10 optima, the one whose location is the conditional mean of the (normalised) target.
-            Paper-silent, ours; measured on the known-Q MDPs (see the README).
+            Paper-silent, ours; measured on the known-Q MDPs (see the README). y is the target eq. 10 is given, or
+            the ``location_target`` passed beside it (``VDRLLoss(location_target="expected")``: DSAC-T's
+            expected-value target, the bootstrap of the target critics' locations).
         detach_location: eq. 10's gradient does not reach the location head: m(s, a) learns from the location
             regression alone (a regression critic of the normalised target, as SAC's Q is) and the DDPM learns
             the target's distribution around it, the chain on u = y - m(s, a) as before. Needs
@@ -194,11 +196,14 @@ class DiffusionCritic(TensorDictModuleBase):
         update_normalizer: bool = True,
         t: torch.Tensor | None = None,
         noise: torch.Tensor | None = None,
+        location_target: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Eq. 10 per element, shape ``[*batch]``: || eps - eps_theta(sqrt(ab_t) y + sqrt(1 - ab_t) eps, t, s, a) ||^2
         with y the normalised ``target_return`` (shape ``[*batch, 1]``), t uniform over the T steps and
         eps standard normal (``t`` of shape ``[*batch]`` and ``noise`` like the target may be given). With a
         location head, eps_theta's input is centred: u_t = sqrt(ab_t) (y - m(s, a)) + sqrt(1 - ab_t) eps.
+        ``location_target`` (raw returns, shaped like ``target_return``; ``None``: ``target_return``) is what the
+        location regression fits.
 
         In training mode, and unless ``update_normalizer=False``, the targets first update the
         normalisation statistics (the way batch norm updates its running statistics).
@@ -211,29 +216,34 @@ class DiffusionCritic(TensorDictModuleBase):
         if update_normalizer and self.training:
             self.normalizer.update_(target_return)
         y = self.normalizer.normalize(target_return.detach())
-        u, chain_u = self.centre(y, self.denoiser.location(observation, action))
+        location_y = None if location_target is None else self.normalizer.normalize(location_target.detach())
+        error, chain_u = self.centre(y, self.denoiser.location(observation, action), location_y)
         if t is None:
             t = torch.randint(0, self.num_steps, y.shape[:-1], device=y.device)
         if noise is None:
             noise = torch.randn_like(y)
         x_t = self.schedule.q_sample(chain_u, t.unsqueeze(-1), noise)
         residual = self.denoiser(x_t, t, observation, action)
-        return self.loss_terms((self.noise_prediction(x_t, t.unsqueeze(-1), residual) - noise).square().sum(-1), u)
+        return self.loss_terms((self.noise_prediction(x_t, t.unsqueeze(-1), residual) - noise).square().sum(-1), error)
 
-    def centre(self, y: torch.Tensor, location: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The normalised target around the location, twice: ``u = y - m(s, a)`` for the location regression, and
-        the variable eq. 10 noises (the same values; with ``detach_location`` without a gradient to m)."""
+    def centre(
+        self, y: torch.Tensor, location: torch.Tensor | None, location_y: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The normalised target around the location, twice: the location regression's error ``location_y - m(s, a)``
+        (``location_y`` defaults to ``y``), and the variable eq. 10 noises, ``u = y - m(s, a)`` (with
+        ``detach_location`` without a gradient to m)."""
         if location is None:
             return y, y
         u = y - location  # the chain's variable is u = y - m(s, a)
-        return u, (y - location.detach() if self.detach_location else u)
+        error = u if location_y is None else location_y - location
+        return error, (y - location.detach() if self.detach_location else u)
 
-    def loss_terms(self, denoising: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Eq. 10's per-element term plus, with ``location_regression``, the location's squared error
-        (``u = y - m(s, a)``, the normalised target around the location)."""
+    def loss_terms(self, denoising: torch.Tensor, error: torch.Tensor) -> torch.Tensor:
+        """Eq. 10's per-element term plus, with ``location_regression``, the location's squared ``error`` (the
+        normalised location target minus m(s, a), see :meth:`centre`)."""
         if not self.location_regression:
             return denoising
-        return denoising + self.location_regression * u.square().sum(-1)
+        return denoising + self.location_regression * error.square().sum(-1)
 
     def noise_prediction(self, x_t: torch.Tensor, t: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         """eps_theta = sqrt(1 - alpha_bar_t) x_t + denoiser output.

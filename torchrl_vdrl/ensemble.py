@@ -162,6 +162,34 @@ def ensemble_sample(
     return samples.view(n, num_samples, *batch, 1)
 
 
+def ensemble_location(
+    critic: DiffusionCritic,
+    params: TensorDictBase,
+    observation: torch.Tensor,
+    action: torch.Tensor,
+    *,
+    target: bool = False,
+    randomness: str = "error",
+) -> torch.Tensor:
+    """Every member's location m(s, a) in raw returns, shape ``[N, *batch, 1]`` (``target=True``: de-normalised
+    with the target statistics). No chain runs: it is the mean a member's samples centre on. ``ValueError`` for a
+    denoiser without a location head."""
+    if getattr(critic.denoiser, "location_net", None) is None:
+        raise ValueError("ensemble_location needs a denoiser with a location head (DenoisingMLP(location_head=True)).")
+    n = params.batch_size[0]
+    batch = observation.shape[:-1]
+    if isinstance(critic.denoiser, DenoisingMLP):
+        location = _StackedDenoisingMLP(critic.denoiser, params).location(*_flat(observation, action))
+    else:
+
+        def member(member_params: TensorDictBase) -> torch.Tensor:
+            with member_params.to_module(critic.denoiser, preserve_module_state=False):
+                return critic.denoiser.location(observation, action)
+
+        location = torch.vmap(member, randomness=randomness)(params)
+    return critic.normalizer.denormalize(location, target=target).reshape(n, *batch, 1)
+
+
 def ensemble_denoising_loss(
     critic: DiffusionCritic,
     params: TensorDictBase,
@@ -170,6 +198,7 @@ def ensemble_denoising_loss(
     target_return: torch.Tensor,
     *,
     per_member_targets: bool = False,
+    location_target: torch.Tensor | None = None,
     t: torch.Tensor | None = None,
     noise: torch.Tensor | None = None,
     reference: bool = False,
@@ -178,7 +207,8 @@ def ensemble_denoising_loss(
     """Eq. 10 for every member, shape ``[N, *batch]``.
 
     ``target_return`` is ``[*batch, 1]`` (one target for all members) or, with
-    ``per_member_targets=True``, ``[N, *batch, 1]``. ``t`` (``[N, *batch]``) and ``noise``
+    ``per_member_targets=True``, ``[N, *batch, 1]``; ``location_target``, shaped alike, is what the location
+    regression fits instead of ``target_return`` (``None``: ``target_return``). ``t`` (``[N, *batch]``) and ``noise``
     (``[N, *batch, 1]``) are drawn when ``None``. The normaliser is left untouched: update it once,
     outside, with :meth:`ReturnNormalizer.update_`. ``randomness``: as for :func:`ensemble_sample`.
     """
@@ -190,21 +220,30 @@ def ensemble_denoising_loss(
         noise = torch.randn(n, *batch, 1, device=observation.device, dtype=observation.dtype)
     if not per_member_targets:
         target_return = target_return.expand(n, *target_return.shape)
+        if location_target is not None:
+            location_target = location_target.expand(n, *location_target.shape)
     if reference or not isinstance(critic.denoiser, DenoisingMLP):
 
-        def member(member_params, member_target, member_t, member_noise):
+        def member(member_params, member_target, member_location_target, member_t, member_noise):
             with member_params.to_module(critic.denoiser, preserve_module_state=False):
                 return critic.denoising_loss(
-                    observation, action, member_target, update_normalizer=False, t=member_t, noise=member_noise
+                    observation, action, member_target, update_normalizer=False, t=member_t, noise=member_noise,
+                    location_target=member_location_target,
                 )
 
-        return torch.vmap(member, randomness=randomness)(params, target_return, t, noise)
-    if target_return.shape != (n, *batch, 1):
-        raise ValueError(f"target_return has shape {tuple(target_return.shape)}; expected {(n, *batch, 1)}.")
+        in_dims = (0, 0, None if location_target is None else 0, 0, 0)
+        return torch.vmap(member, in_dims=in_dims, randomness=randomness)(params, target_return, location_target, t, noise)
+    for name, value in (("target_return", target_return), ("location_target", location_target)):
+        if value is not None and value.shape != (n, *batch, 1):
+            raise ValueError(f"{name} has shape {tuple(value.shape)}; expected {(n, *batch, 1)}.")
     stacked = _StackedDenoisingMLP(critic.denoiser, params)
     flat_observation, flat_action = _flat(observation, action)
     y = critic.normalizer.normalize(target_return.detach()).reshape(n, 1, -1, 1)
-    u, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action))  # u = y - m(s, a), see critic.py
+    location_y = None
+    if location_target is not None:
+        location_y = critic.normalizer.normalize(location_target.detach()).reshape(n, 1, -1, 1)
+    # u = y - m(s, a), see critic.py; the location regression fits location_y (y when None)
+    error, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action), location_y)
     flat_t = t.reshape(n, 1, -1, 1)
     flat_noise = noise.reshape(n, 1, -1, 1)
     x_t = critic.schedule.q_sample(chain_u, flat_t, flat_noise)
@@ -213,5 +252,5 @@ def ensemble_denoising_loss(
     time_features = torch.gather(table, 1, t.reshape(n, -1, 1).expand(-1, -1, table.shape[-1]))
     features = stacked.condition(flat_observation, flat_action) + time_features.unsqueeze(1)
     residual = stacked.denoise(x_t, features)
-    error = critic.loss_terms((critic.noise_prediction(x_t, flat_t, residual) - flat_noise).square().sum(-1), u)
-    return error.view(n, *batch)
+    loss = critic.loss_terms((critic.noise_prediction(x_t, flat_t, residual) - flat_noise).square().sum(-1), error)
+    return loss.view(n, *batch)

@@ -205,6 +205,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         targets_per_transition=algo.get("targets_per_transition", 1),
         target_policy=algo.get("target_policy", "target"),
         actor_critics=algo.get("actor_critics", "online"),
+        location_target=cfg.diffusion.get("location_target", "sampled"),  # absent from runs saved before the key
         entropy=algo.entropy,
         alpha_init=algo.alpha_init,
         gamma=cfg.optim.gamma,

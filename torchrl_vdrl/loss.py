@@ -20,7 +20,7 @@ from ._checks import check_count
 from .critic import DiffusionCritic
 from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_sample
 from .policy import check_entropy_actor, sample_action
-from .target import TARGET_POLICIES, SampleSelectionTarget
+from .target import LOCATION_TARGETS, TARGET_POLICIES, SampleSelectionTarget
 
 REDUCTIONS = ("mean", "sum", "none")
 ACTOR_CRITICS = ("online", "target")  # whose return samples eq. 13 differentiates: the critics, or their Polyak targets
@@ -106,6 +106,13 @@ class VDRLLoss(LossModule):
             with less gradient noise per transition; it costs M target chains and M denoising terms per update.
         target_policy: where eq. 11's a' comes from: ``"target"`` (Algorithm 1: the Polyak-averaged target policy)
             or ``"online"`` (ours, an ablation: the current policy, as TorchRL's ``SACLoss`` samples it).
+        location_target: what the critics' location regression (``DiffusionCritic(location_regression=w > 0)``)
+            fits: ``"sampled"``, eq. 11's sampled target y, or ``"expected"`` (ours, an ablation after DSAC-T's
+            expected value substituting): the same bootstrap on the target critics' *locations* m_i(s', a') instead of
+            their samples (:class:`SampleSelectionTarget`'s ``location_target_key``), so that the mean the samples
+            centre on learns from a target without the return noise of the critics' own spread, as a regression
+            critic's does. Eq. 10 still fits the sampled y: the critic still learns the target's distribution.
+            ``"expected"`` needs ``location_regression > 0``, else ``ValueError``.
         actor_critics: whose samples eq. 13 differentiates: ``"online"`` (the critics being trained, as SAC and DSAC-T
             do) or ``"target"`` (an ablation: their Polyak-averaged copies, de-normalised with the target statistics;
             eq. 13 as printed writes the expectation under Z_theta-bar_i, with eq. 12's variable Z(s', a'), so the bar
@@ -151,6 +158,8 @@ class VDRLLoss(LossModule):
             value: where the selected next-state return is handed to the value estimator.
                 Defaults to ``"state_value"``.
             value_target: where the target return is written. Defaults to ``"value_target"``.
+            location_target: where the expected-value target of the location regression is written
+                (``location_target="expected"``). Defaults to ``"location_target"``.
             reward, done, terminated: the ``"next"`` entries read by the value estimator.
             priority: where the per-sample TD error is written for a prioritised buffer. Defaults to ``"td_error"``.
             priority_weight: the importance weights a prioritised buffer writes; when the batch has them the
@@ -160,6 +169,7 @@ class VDRLLoss(LossModule):
         action: NestedKey = "action"
         value: NestedKey = "state_value"
         value_target: NestedKey = "value_target"
+        location_target: NestedKey = "location_target"
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
@@ -191,6 +201,7 @@ class VDRLLoss(LossModule):
         target_samples: int = 1,
         targets_per_transition: int = 1,
         target_policy: str = "target",
+        location_target: str = "sampled",
         actor_critics: str = "online",
         entropy: bool = True,
         alpha_init: float = 1.0,
@@ -215,6 +226,14 @@ class VDRLLoss(LossModule):
             raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}.")
         check_coupling(coupling)
         critics = self._ensemble_members(value_network, num_value_nets)
+        if location_target not in LOCATION_TARGETS:
+            raise ValueError(f"Unknown location_target {location_target!r}; allowed are {LOCATION_TARGETS}.")
+        if location_target == "expected" and not critics[0].location_regression:
+            raise ValueError(
+                "location_target='expected' needs critics with location_regression > 0 (the location regression is "
+                "what fits it); got location_regression=0."
+            )
+        self.location_target = location_target
         self.coupling = coupling
         self.num_value_nets = num_value_nets
         self.num_samples = num_samples
@@ -297,8 +316,8 @@ class VDRLLoss(LossModule):
 
     def _target_keys(self) -> dict:
         keys = self.tensor_keys
-        return {"action_key": keys.action, "value_key": keys.value,
-                "value_target_key": keys.value_target}
+        return {"action_key": keys.action, "value_key": keys.value, "value_target_key": keys.value_target,
+                "location_target_key": keys.location_target if self.location_target == "expected" else None}
 
     # ----------------------------------------------------------------------------- TorchRL plumbing
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -442,17 +461,24 @@ class VDRLLoss(LossModule):
             randomness=self.vmap_randomness,
         )
         target = target_td.get(keys.value_target)  # [M, *batch, 1] with M draws, else [*batch, 1]
+        location_target = target_td.get(keys.location_target) if self.location_target == "expected" else None
         independent = self.sample_selection.selection == "independent"
         if independent:
             target = target.movedim(-2, 0)  # [N, (M,) *batch, 1]: one target per critic
+            location_target = None if location_target is None else location_target.movedim(-2, 0)
         valid = self._valid(tensordict, batch_size)
         if valid is not None:
             # Masked elements (padding) neither count nor poison: zeroed before the loss (a NaN there would
             # reach the gradient through torch.where), left out of the check and of the statistics.
             target = torch.where(valid.unsqueeze(-1), target, torch.zeros_like(target))
+            if location_target is not None:
+                location_target = torch.where(valid.unsqueeze(-1), location_target, torch.zeros_like(location_target))
         scored = target if valid is None else target[..., valid, :]
         if self.check_finite:
             self._check_finite(scored, "the target return")
+            if location_target is not None:
+                self._check_finite(location_target if valid is None else location_target[..., valid, :],
+                                   "the location target")
         if self.training:
             self.return_normalizer.update_(scored)
         observation = tensordict.get(self.critic.in_keys[0])
@@ -462,7 +488,7 @@ class VDRLLoss(LossModule):
                                                                   action.expand(draws, *action.shape))
         loss = ensemble_denoising_loss(
             self.critic, self.value_network_params, *scored_inputs, target, per_member_targets=independent,
-            randomness=self.vmap_randomness,
+            location_target=location_target, randomness=self.vmap_randomness,
         ).sum(0)
         if draws > 1:
             # The M-sample estimate of eq. 10's expectation over the target, per transition.

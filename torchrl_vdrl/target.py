@@ -20,10 +20,12 @@ from torchrl.objectives.value import TD0Estimator, ValueEstimatorBase
 
 from ._checks import check_count
 from .critic import DiffusionCritic
-from .ensemble import check_coupling, ensemble_sample
+from .ensemble import check_coupling, ensemble_location, ensemble_sample
 from .policy import sample_action
 
 SELECTION_RULES = ("min", "mean", "independent")
+# What the location regression fits: eq. 11's sampled target, or its expected-value counterpart (DSAC-T)
+LOCATION_TARGETS = ("sampled", "expected")
 TARGET_POLICIES = ("target", "online")  # where a' comes from: the Polyak target policy (Algorithm 1), or the current one
 
 
@@ -52,6 +54,11 @@ class SampleSelectionTarget(TensorDictModuleBase):
             selected next-state value is handed to the estimator.
         target_statistics: de-normalise the target critics' samples with the normaliser's target
             statistics (``True``, for Polyak-averaged target weights) or its online ones.
+        location_target_key: where to write, besides eq. 11's sample, its *expected-value* counterpart
+            r + gamma (1 - terminated) [sel_i m_i(s', a') - alpha log pi'(a' | s')], the same a' and selection
+            rule applied to the target critics' locations m_i (the means their samples centre on) instead of
+            their samples: DSAC-T's expected value substituting, the target of a regression critic (ours; the
+            location regression of ``VDRLLoss(location_target="expected")``). ``None``: not computed.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -79,8 +86,12 @@ class SampleSelectionTarget(TensorDictModuleBase):
         value_key: NestedKey = "state_value",
         value_target_key: NestedKey = "value_target",
         target_statistics: bool = True,
+        location_target_key: NestedKey | None = None,
     ) -> None:
         super().__init__()
+        if location_target_key is not None and getattr(value_network.denoiser, "location_net", None) is None:
+            raise ValueError("location_target_key needs a critic whose denoiser has a location head.")
+        self.location_target_key = location_target_key
         self.target_statistics = target_statistics
         if selection not in SELECTION_RULES:
             raise ValueError(f"Unknown selection rule {selection!r}; allowed rules are {SELECTION_RULES}.")
@@ -95,7 +106,7 @@ class SampleSelectionTarget(TensorDictModuleBase):
         self.action_key = action_key
         self.value_target_key = value_target_key
         self.value_estimator.set_keys(value=value_key)
-        self.out_keys = [value_target_key]
+        self.out_keys = [value_target_key] + ([] if location_target_key is None else [location_target_key])
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -143,13 +154,22 @@ class SampleSelectionTarget(TensorDictModuleBase):
             self.value_network, value_params, next_observation, next_action, self.num_samples,
             target=self.target_statistics, coupling=self.coupling, randomness=randomness,
         ).mean(1)  # [N, *batch, 1]: one draw per critic (eq. 11), or the mean of num_samples
-        next_value = self.select(next_samples)  # Eq. 11: sample selection
-        if alpha is not None:
-            next_value = next_value - alpha * next_log_prob.unsqueeze(-1)
+        next_values = {self.value_target_key: self.select(next_samples)}  # Eq. 11: sample selection
+        if self.location_target_key is not None:
+            # The same rule on the means the target critics' samples centre on: a bootstrap without return noise.
+            next_values[self.location_target_key] = self.select(ensemble_location(
+                self.value_network, value_params, next_observation, next_action, target=self.target_statistics,
+                randomness=randomness,
+            ))
+        for key, next_value in next_values.items():
+            if alpha is not None:
+                next_value = next_value - alpha * next_log_prob.unsqueeze(-1)
+            tensordict.set(key, self._discount(tensordict, next_value))
+        return tensordict
+
+    def _discount(self, tensordict: TensorDictBase, next_value: torch.Tensor) -> torch.Tensor:
+        """r + gamma (1 - terminated) next_value through the value estimator; ``[*batch, N, 1]`` for per-critic values."""
         if self.selection == "independent":
             expanded = tensordict.expand(next_value.shape[0], *tensordict.batch_size)
-            target = self.value_estimator.value_estimate(expanded, next_value=next_value).movedim(0, -2)
-        else:
-            target = self.value_estimator.value_estimate(tensordict, next_value=next_value)
-        tensordict.set(self.value_target_key, target)
-        return tensordict
+            return self.value_estimator.value_estimate(expanded, next_value=next_value).movedim(0, -2)
+        return self.value_estimator.value_estimate(tensordict, next_value=next_value)
