@@ -70,6 +70,9 @@ VARIANTS = {
     "expected_w01": {"critic": {"location_regression": 0.1}, "loss": {"location_target": "expected"}},  # eq. 10 reaches m too
     "anchored_expected": {"critic": {"location_regression": 1.0}, "loss": {"location_target": "expected"}},  # w = 1, eq. 10 on m
     "detached": {"critic": {"location_regression": 1.0, "detach_location": True}},  # m regressed on eq. 11's sample alone
+    "beta_variance": {"critic": {"reverse_variance": "beta"}},  # reverse steps with sigma_t^2 = beta_t, not beta-tilde_t
+    "expected_beta": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "beta"},
+                      "loss": {"location_target": "expected"}},
 }
 # Issue #10's targets, mean over seeds, checked twice: on the final measurement, and on the *settled* estimate
 # (each seed's mean over the measurements of the run's last quarter), which a critic whose estimate fluctuates

@@ -50,6 +50,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.detach_location=1", "diffusion.detach_location"),
         ("diffusion.location_init=normal", "diffusion.location_init"),
         ("diffusion.location_target=mean", "diffusion.location_target"),
+        ("diffusion.reverse_variance=tilde", "diffusion.reverse_variance"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         ("algo.policy_delay=0", "algo.policy_delay"),

@@ -253,3 +253,26 @@ def test_target_statistics_are_set_by_the_first_batch_then_left_to_the_target_up
     assert not list(norm.parameters())  # buffers: no optimiser sees them
     x = torch.randn(5)
     torch.testing.assert_close(norm.denormalize(x, target=True), x * norm.target_scale + norm.target_loc)
+
+
+def _fitted_spread(reverse_variance: str, sigma: float = 0.3) -> float:
+    """Eq. 10 on fixed targets f(s, a) + sigma eps (no bootstrap), a 2x64 critic; its samples' mean std at fresh (s, a)."""
+    torch.manual_seed(0)
+    critic = DiffusionCritic(DenoisingMLP(2, 1, (64, 64)), NoiseSchedule(10, reverse_variance=reverse_variance))
+    optimizer = torch.optim.Adam(critic.parameters(), 1e-3)
+    for _ in range(600):
+        s, a = torch.rand(256, 2) * 2 - 1, torch.rand(256, 1) * 2 - 1
+        y = 3 * s[:, :1] + s[:, 1:] ** 2 - a**2 + sigma * torch.randn(256, 1)
+        optimizer.zero_grad()
+        critic.denoising_loss(s, a, y).mean().backward()
+        optimizer.step()
+    with torch.no_grad():
+        s, a = torch.rand(256, 2) * 2 - 1, torch.rand(256, 1) * 2 - 1
+        return critic.sample(s, a, 64).std(0).mean().item()
+
+
+def test_beta_reverse_variance_keeps_the_width_of_a_narrow_return_law():
+    # A return spread of 0.3 is ~0.17 of the normaliser's scale here: with beta-tilde steps the 10-step chain fits
+    # well under it (0.18-0.19 measured), with beta steps close to it (0.31-0.32).
+    assert _fitted_spread("posterior") < 0.75 * 0.3
+    assert abs(_fitted_spread("beta") - 0.3) < 0.15 * 0.3

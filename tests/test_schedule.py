@@ -61,3 +61,17 @@ def test_bad_num_steps(bad):
 def test_unknown_kind_lists_allowed():
     with pytest.raises(ValueError, match="'quadratic'.*linear.*cosine.*vp"):
         NoiseSchedule(10, "quadratic")
+
+
+@pytest.mark.parametrize("kind", ["linear", "cosine", "vp"])
+def test_reverse_variance_is_beta_tilde_or_beta(kind):
+    posterior, beta = NoiseSchedule(10, kind), NoiseSchedule(10, kind, reverse_variance="beta")
+    for t in range(10):
+        expected_posterior = posterior.posterior_variance[t].sqrt().item() if t else 0.0
+        expected_beta = beta.betas[t].sqrt().item() if t else 0.0  # the last step adds no noise either way
+        assert math.isclose(posterior.reverse_coefficients[t][4], expected_posterior, rel_tol=1e-5, abs_tol=1e-7)
+        assert math.isclose(beta.reverse_coefficients[t][4], expected_beta, rel_tol=1e-5, abs_tol=1e-7)
+        assert posterior.reverse_coefficients[t][:4] == beta.reverse_coefficients[t][:4]  # the mean is the same
+    assert beta.reverse_coefficients[1][4] > posterior.reverse_coefficients[1][4]
+    with pytest.raises(ValueError, match="reverse_variance 'tilde'.*posterior.*beta"):
+        NoiseSchedule(10, reverse_variance="tilde")

@@ -12,7 +12,7 @@ from typing import Any
 from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
 from .loss import ACTOR_CRITICS
-from .schedule import SCHEDULE_KINDS
+from .schedule import REVERSE_VARIANCES, SCHEDULE_KINDS
 from .target import LOCATION_TARGETS, SELECTION_RULES, TARGET_POLICIES
 
 ALGORITHMS = ("vdrl", "sac", "td3", "tqc")
@@ -73,6 +73,8 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, key, lambda v: _number(v) and v > 0, "a number > 0")
     _check(cfg, "diffusion.steps", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     _check(cfg, "diffusion.schedule", lambda v: v in SCHEDULE_KINDS, f"one of {SCHEDULE_KINDS}")
+    if "reverse_variance" in cfg.diffusion:
+        _check(cfg, "diffusion.reverse_variance", lambda v: v in REVERSE_VARIANCES, f"one of {REVERSE_VARIANCES}")
     _check(cfg, "diffusion.location_init", lambda v: v in LOCATION_INITS, f"one of {LOCATION_INITS}")
     _check(cfg, "diffusion.clip_denoised", lambda v: v is None or (_number(v) and v > 0), "a number > 0 or null")
     _check(cfg, "diffusion.location_regression", lambda v: _number(v) and v >= 0, "a number >= 0")

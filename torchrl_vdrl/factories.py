@@ -169,7 +169,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
             location_head=diffusion.location_head,
             location_init=diffusion.location_init,
         ),
-        NoiseSchedule(diffusion.steps, diffusion.schedule),
+        NoiseSchedule(diffusion.steps, diffusion.schedule, diffusion.get("reverse_variance", "posterior")),
         normalizer=ReturnNormalizer(momentum=diffusion.normalizer_momentum, enabled=diffusion.normalize_returns),
         clip_denoised=diffusion.clip_denoised,
         location_regression=diffusion.location_regression,

@@ -298,7 +298,9 @@ def make_diffusion_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256), *
     ``schedule``, ``steps`` and ``normalizer``, the :class:`ReturnNormalizer` keywords) and ``loss``
     :class:`VDRLLoss` keywords."""
     critic = dict(critic or {})
-    schedule = NoiseSchedule(critic.pop("steps", 10), critic.pop("schedule", "cosine"))
+    schedule = NoiseSchedule(
+        critic.pop("steps", 10), critic.pop("schedule", "cosine"), critic.pop("reverse_variance", "posterior")
+    )
     normalizer = ReturnNormalizer(**critic.pop("normalizer", {}))
     net = DiffusionCritic(DenoisingMLP(mdp.observation_dim, mdp.action_dim, tuple(num_cells), **(denoiser or {})),
                           schedule, normalizer=normalizer, **critic)

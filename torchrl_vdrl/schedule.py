@@ -20,6 +20,8 @@ from torch import nn
 from ._checks import check_count
 
 SCHEDULE_KINDS = ("linear", "cosine", "vp")
+# sigma_t^2 of the reverse step: DDPM's two choices, the posterior's beta-tilde_t (its lower bound) or beta_t (its upper)
+REVERSE_VARIANCES = ("posterior", "beta")
 
 
 def _betas(num_steps: int, kind: str) -> torch.Tensor:
@@ -42,6 +44,10 @@ def _betas(num_steps: int, kind: str) -> torch.Tensor:
 class NoiseSchedule(nn.Module):
     """Betas of a ``num_steps``-step DDPM and the coefficients of its forward and reverse processes.
 
+    ``reverse_variance`` sets sigma_t^2 of the reverse steps: ``"posterior"`` (beta-tilde_t, DDPM's and Diffusion-QL's
+    choice, the default) or ``"beta"`` (beta_t, DDPM's other choice; ours, an ablation: at T = 10 the first
+    under-disperses and the second over-disperses a fitted return law, and eq. 11's bootstrap compounds either).
+
     Every coefficient is a float32 buffer of shape ``[num_steps]``, computed once in float64:
 
     - ``betas``, ``alphas`` (= 1 - beta), ``alphas_cumprod`` (alpha_bar_t), ``alphas_cumprod_prev``;
@@ -63,13 +69,16 @@ class NoiseSchedule(nn.Module):
         True
     """
 
-    def __init__(self, num_steps: int = 10, kind: str = "cosine") -> None:
+    def __init__(self, num_steps: int = 10, kind: str = "cosine", reverse_variance: str = "posterior") -> None:
         super().__init__()
         check_count("num_steps", num_steps)
         if kind not in SCHEDULE_KINDS:
             raise ValueError(f"Unknown noise schedule kind {kind!r}; allowed kinds are {SCHEDULE_KINDS}.")
+        if reverse_variance not in REVERSE_VARIANCES:
+            raise ValueError(f"Unknown reverse_variance {reverse_variance!r}; allowed are {REVERSE_VARIANCES}.")
         self.num_steps = num_steps
         self.kind = kind
+        self.reverse_variance = reverse_variance
 
         betas = _betas(num_steps, kind)
         alphas = 1 - betas
@@ -101,10 +110,20 @@ class NoiseSchedule(nn.Module):
                 ((1 - alphas_cumprod[t]) / alphas_cumprod[t]).sqrt().item(),
                 coefficients["posterior_mean_coef1"][t].item(),
                 coefficients["posterior_mean_coef2"][t].item(),
-                (0.5 * coefficients["posterior_log_variance_clipped"][t]).exp().item() if t > 0 else 0.0,
+                self._reverse_std(coefficients, t),
             )
             for t in range(num_steps)
         ]
+
+    def _reverse_std(self, coefficients: dict[str, torch.Tensor], t: int) -> float:
+        """sigma_t of reverse step t (none at the last, t = 0). DDPM (Ho et al., sec. 3.2) allows beta-tilde_t, exact for a
+        point x_0, or beta_t, exact for x_0 ~ N(0, 1): with a model fitted imperfectly and T = 10 steps the first
+        under-disperses (on a return law of 0.17 normaliser units, 0.65 of its width fitted offline; see the README)."""
+        if t == 0:
+            return 0.0
+        if self.reverse_variance == "beta":
+            return coefficients["betas"][t].sqrt().item()
+        return (0.5 * coefficients["posterior_log_variance_clipped"][t]).exp().item()
 
     def q_sample(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """Draws x_t ~ q(x_t | x_0) (eq. 6): sqrt(alpha_bar_t) x_0 + sqrt(1 - alpha_bar_t) eps."""
@@ -123,4 +142,4 @@ class NoiseSchedule(nn.Module):
         return mean if t == 0 else mean.add_(noise, alpha=sigma)
 
     def extra_repr(self) -> str:
-        return f"num_steps={self.num_steps}, kind={self.kind!r}"
+        return f"num_steps={self.num_steps}, kind={self.kind!r}, reverse_variance={self.reverse_variance!r}"
