@@ -460,25 +460,15 @@ class VDRLLoss(LossModule):
             alpha=self._alpha if self.entropy else None,
             randomness=self.vmap_randomness,
         )
-        target = target_td.get(keys.value_target)  # [M, *batch, 1] with M draws, else [*batch, 1]
-        location_target = target_td.get(keys.location_target) if self.location_target == "expected" else None
         independent = self.sample_selection.selection == "independent"
-        if independent:
-            target = target.movedim(-2, 0)  # [N, (M,) *batch, 1]: one target per critic
-            location_target = None if location_target is None else location_target.movedim(-2, 0)
         valid = self._valid(tensordict, batch_size)
-        if valid is not None:
-            # Masked elements (padding) neither count nor poison: zeroed before the loss (a NaN there would
-            # reach the gradient through torch.where), left out of the check and of the statistics.
-            target = torch.where(valid.unsqueeze(-1), target, torch.zeros_like(target))
-            if location_target is not None:
-                location_target = torch.where(valid.unsqueeze(-1), location_target, torch.zeros_like(location_target))
-        scored = target if valid is None else target[..., valid, :]
-        if self.check_finite:
-            self._check_finite(scored, "the target return")
-            if location_target is not None:
-                self._check_finite(location_target if valid is None else location_target[..., valid, :],
-                                   "the location target")
+        # [M, *batch, 1] with M draws, else [*batch, 1]; [N, ...] first with independent selection
+        target, scored = self._prepared_target(target_td.get(keys.value_target), independent, valid, "the target return")
+        location_target = None
+        if self.location_target == "expected":
+            location_target, _ = self._prepared_target(
+                target_td.get(keys.location_target), independent, valid, "the location target"
+            )
         if self.training:
             self.return_normalizer.update_(scored)
         observation = tensordict.get(self.critic.in_keys[0])
@@ -500,6 +490,22 @@ class VDRLLoss(LossModule):
         if weights is not None:
             info["td_error"] = self._td_error(observation, action, target)
         return self._reduce_loss(loss, tensordict, weights=weights), info
+
+    def _prepared_target(
+        self, value: torch.Tensor, independent: bool, valid: torch.Tensor | None, what: str
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A target as eq. 10 takes it (one per critic first with ``independent`` selection, masked elements zeroed)
+        and its valid elements, checked finite."""
+        if independent:
+            value = value.movedim(-2, 0)  # [N, (M,) *batch, 1]: one target per critic
+        if valid is not None:
+            # Masked elements (padding) neither count nor poison: zeroed before the loss (a NaN there would
+            # reach the gradient through torch.where), left out of the check and of the statistics.
+            value = torch.where(valid.unsqueeze(-1), value, torch.zeros_like(value))
+        scored = value if valid is None else value[..., valid, :]
+        if self.check_finite:
+            self._check_finite(scored, what)
+        return value, scored
 
     @torch.no_grad()
     def _td_error(self, observation: torch.Tensor, action: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
