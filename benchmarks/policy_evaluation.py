@@ -73,6 +73,14 @@ VARIANTS = {
     "beta_variance": {"critic": {"reverse_variance": "beta"}},  # reverse steps with sigma_t^2 = beta_t, not beta-tilde_t
     "expected_beta": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "beta"},
                       "loss": {"location_target": "expected"}},
+    # sigma_t^2 = beta-tilde_t + coef1_t^2 Var[x_0 | x_t], the variance a second denoiser output learns (Bao et al., 2022)
+    "learned_variance": {"critic": {"reverse_variance": "learned"}},
+    "expected_learned": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "learned"},
+                         "loss": {"location_target": "expected"}},
+    # the same with Var[x_0 | x_t] from the residual's slope in x_t (Tweedie's formula): no parameter, no loss term
+    "tweedie_variance": {"critic": {"reverse_variance": "tweedie"}},
+    "expected_tweedie": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "tweedie"},
+                         "loss": {"location_target": "expected"}},
 }
 # Issue #10's targets, mean over seeds, checked twice: on the final measurement, and on the *settled* estimate
 # (each seed's mean over the measurements of the run's last quarter), which a critic whose estimate fluctuates

@@ -138,3 +138,17 @@ def test_every_config_key_is_validated(algo):
         if not refused:
             unchecked.append(key)
     assert not unchecked, f"keys that accept every bad value: {unchecked}"
+
+
+def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
+    from torchrl_vdrl.factories import make_critic, make_env
+
+    cfg = config("env=InvertedPendulum", "diffusion.reverse_variance=learned")
+    validate_config(cfg)
+    env = make_env(cfg, 0)
+    try:
+        critic = make_critic(cfg, env, torch.device("cpu"))
+    finally:
+        env.close()
+    assert critic.schedule.reverse_variance == "learned" and critic.noise_draws == cfg.diffusion.steps + 1
+    assert critic.denoiser.learned_variance and critic.denoiser.body[-1].out_features == 2

@@ -258,7 +258,10 @@ def test_target_statistics_are_set_by_the_first_batch_then_left_to_the_target_up
 def _fitted_spread(reverse_variance: str, sigma: float = 0.3) -> float:
     """Eq. 10 on fixed targets f(s, a) + sigma eps (no bootstrap), a 2x64 critic; its samples' mean std at fresh (s, a)."""
     torch.manual_seed(0)
-    critic = DiffusionCritic(DenoisingMLP(2, 1, (64, 64)), NoiseSchedule(10, reverse_variance=reverse_variance))
+    critic = DiffusionCritic(
+        DenoisingMLP(2, 1, (64, 64), learned_variance=reverse_variance == "learned"),
+        NoiseSchedule(10, reverse_variance=reverse_variance),
+    )
     optimizer = torch.optim.Adam(critic.parameters(), 1e-3)
     for _ in range(600):
         s, a = torch.rand(256, 2) * 2 - 1, torch.rand(256, 1) * 2 - 1
@@ -271,8 +274,137 @@ def _fitted_spread(reverse_variance: str, sigma: float = 0.3) -> float:
         return critic.sample(s, a, 64).std(0).mean().item()
 
 
-def test_beta_reverse_variance_keeps_the_width_of_a_narrow_return_law():
+def test_beta_and_tweedie_reverse_variances_keep_the_width_of_a_narrow_return_law():
     # A return spread of 0.3 is ~0.17 of the normaliser's scale here: with beta-tilde steps the 10-step chain fits
     # well under it (0.18-0.19 measured), with beta steps close to it (0.31-0.32).
     assert _fitted_spread("posterior") < 0.75 * 0.3
     assert abs(_fitted_spread("beta") - 0.3) < 0.15 * 0.3
+    # Var[x_0 | x_t] from the residual's slope: 0.299 measured (the learned second output: 0.333, the fit's own error
+    # counted as width).
+    assert abs(_fitted_spread("tweedie") - 0.3) < 0.05 * 0.3
+
+
+class _ExactGaussianDenoiser:
+    """The exact outputs for N(0, s^2) data, for ``reverse_chain`` (features carry the step index): the noise residual
+    E[eps | x_t] - sqrt(1 - ab_t) x_t and the log-variance offset log Var[x_0 | x_t] - log(1 - ab_t)."""
+
+    def __init__(self, schedule: NoiseSchedule, s: float) -> None:
+        self.schedule, self.s2 = schedule, s * s
+
+    def denoise(self, x, features):
+        ab = self.schedule.alphas_cumprod[int(features[0, 0].item())].double()
+        denominator = ab * self.s2 + 1 - ab
+        residual = (1 - ab).sqrt() * x * (1 / denominator - 1)
+        offset = torch.full_like(x, torch.log(self.s2 / denominator).item())
+        return torch.cat([residual, offset], -1)
+
+
+@pytest.mark.parametrize("s", [0.05, 0.2, 0.6])
+def test_adaptive_variance_chain_reproduces_a_gaussian_law_at_ten_steps(s):
+    # With the exact mean and Var[x_0 | x_t] (a second output, or the slope of the exact residual in x_t), ten Gaussian
+    # steps are exact for Gaussian data: the width is the law's. DDPM's beta-tilde steps with the same exact mean give
+    # 0.28 / 0.66 / 0.80 of it (its last step adds no noise).
+    torch.manual_seed(0)
+    results = {}
+    for variance in ("learned", "tweedie", "posterior"):
+        schedule = NoiseSchedule(10, reverse_variance=variance)
+        denoiser = DenoisingMLP(3, 2, (8,), learned_variance=variance == "learned")
+        critic = DiffusionCritic(denoiser, schedule, clip_denoised=None)
+        exact = _ExactGaussianDenoiser(schedule, s)
+        if variance != "learned":  # the same mean without the variance output
+            exact_mean = exact
+            exact = type("Mean", (), {"denoise": lambda self, x, f: exact_mean.denoise(x, f)[..., :1]})()
+        noise = torch.randn(schedule.noise_draws, 40_000, 1, dtype=torch.float64)
+        steps = torch.arange(10, dtype=torch.float64).view(10, 1, 1)
+        z = critic.reverse_chain(exact, torch.zeros(40_000, 1, dtype=torch.float64), steps, noise)
+        results[variance] = z.std().item() / s
+        assert abs(z.mean().item()) < 0.02 * s + 1e-3
+    assert results["learned"] == pytest.approx(1.0, abs=0.02)
+    assert results["tweedie"] == pytest.approx(1.0, abs=0.02)
+    assert results["posterior"] < 0.85
+
+
+def test_learned_variance_needs_a_denoiser_with_a_variance_output():
+    with pytest.raises(ValueError, match="reverse_variance='learned'.*with a variance output"):
+        DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10, reverse_variance="learned"))
+    with pytest.raises(ValueError, match="reverse_variance='posterior'.*without a variance output"):
+        DiffusionCritic(DenoisingMLP(3, 2, learned_variance=True), NoiseSchedule(10))
+
+
+@pytest.mark.parametrize("variance", ["learned", "tweedie"])
+def test_untrained_adaptive_variance_critic_samples_exactly_standard_normal(variance):
+    # At a zero output layer both give N(0, 1) data's Var[x_0 | x_t], so sigma_t^2 = beta_t and the last step is noisy:
+    # an untrained critic samples N(0, 1) around the running mean, not the ~0.8 of it that beta-tilde steps give.
+    torch.manual_seed(0)
+    learned = variance == "learned"
+    critic = DiffusionCritic(DenoisingMLP(3, 2, learned_variance=learned), NoiseSchedule(10, reverse_variance=variance))
+    critic.normalizer.update_(torch.tensor([[90.0], [110.0]]))  # loc 100, scale 10
+    observation, action = torch.randn(20_000, 3), torch.randn(20_000, 2)
+    z = critic.sample(observation, action)
+    assert z.mean().item() == pytest.approx(100, abs=0.3)
+    assert z.std().item() == pytest.approx(10.0, rel=0.02)
+    if learned:  # a variance output above N(0, 1) data's is capped there in the chain: sigma_t^2 never exceeds beta_t
+        torch.nn.init.constant_(critic.denoiser.body[-1].bias[1:], 5.0)
+        assert critic.sample(observation, action).std().item() == pytest.approx(10.0, rel=0.02)
+
+
+def test_learned_variance_term_leaves_the_residual_output_and_the_location_alone():
+    """The variance term's gradient: 0.5 (1 - e^2 / v) on the variance output, nothing on the noise residual (whose
+    gradient stays eq. 10's) or on the chain's variable u (the location's path)."""
+    torch.manual_seed(0)
+    critic = DiffusionCritic(DenoisingMLP(3, 2, learned_variance=True), NoiseSchedule(10, reverse_variance="learned"))
+    t = torch.randint(0, 10, (64, 1))
+    x_t, noise, u = torch.randn(64, 1), torch.randn(64, 1), torch.randn(64, 1, requires_grad=True)
+    output = torch.randn(64, 2, requires_grad=True)
+    loss = critic.denoising_terms(x_t, t, output, noise, u, u)
+    grad_output, grad_u = torch.autograd.grad(loss.sum(), [output, u], allow_unused=True)
+    schedule = critic.schedule
+    eps = schedule.sqrt_one_minus_alphas_cumprod[t] * x_t + output[:, :1]
+    torch.testing.assert_close(grad_output[:, :1], 2 * (eps - noise).detach())
+    e = u - critic.clip(schedule.predict_start(x_t, t, eps))
+    v = schedule.x0_log_variance(output[:, 1:], t).exp()
+    torch.testing.assert_close(grad_output[:, 1:], (0.5 * (1 - e.square() / v)).detach())
+    assert grad_u is None or grad_u.abs().max() == 0
+
+
+def test_tweedie_chain_gradient_in_the_action_matches_finite_differences():
+    # The noise scale now depends on the action through the residual's slope (a jvp inside the chain): eq. 13's
+    # gradient must carry that term too. Float64, fixed chain noise, central differences.
+    torch.manual_seed(0)
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(10, reverse_variance="tweedie")).double()
+    torch.nn.init.normal_(critic.denoiser.body[-1].weight, std=0.3)
+    torch.nn.init.normal_(critic.denoiser.input_layer.weight, std=3.0)  # a residual with a slope in x_t worth measuring
+    observation = torch.randn(4, 3, dtype=torch.float64)
+    action = torch.randn(4, 2, dtype=torch.float64, requires_grad=True)
+    noise = torch.randn(critic.noise_draws, 2, 4, 1, dtype=torch.float64)
+    grad = torch.autograd.grad(critic.sample(observation, action, 2, noise=noise).sum(), action)[0]
+    numeric = torch.zeros_like(action)
+    with torch.no_grad():
+        for index in range(action.numel()):
+            step = torch.zeros_like(action).view(-1)
+            step[index] = 1e-5
+            step = step.view_as(action)
+            numeric.view(-1)[index] = (
+                critic.sample(observation, action + step, 2, noise=noise).sum()
+                - critic.sample(observation, action - step, 2, noise=noise).sum()
+            ) / 2e-5
+    torch.testing.assert_close(grad, numeric, rtol=1e-5, atol=1e-7)
+    assert grad.abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("activation", [torch.nn.Mish, torch.nn.GELU])
+def test_denoise_with_slope_is_the_jvp_of_denoise(activation):
+    torch.manual_seed(0)
+    denoiser = DenoisingMLP(3, 2, (16, 16), activation=activation)
+    torch.nn.init.normal_(denoiser.body[-1].weight, std=0.3)
+    action = torch.randn(7, 2, requires_grad=True)
+    features = denoiser.condition(torch.randn(7, 3), action) + denoiser.time_features(torch.randint(0, 10, (7,)))
+    x = torch.randn(7, 1)
+    output, slope = denoiser.denoise_with_slope(x, features)
+    expected, expected_slope = torch.func.jvp(lambda x_t: denoiser.denoise(x_t, features), (x,), (torch.ones_like(x),))
+    torch.testing.assert_close(output, expected)
+    torch.testing.assert_close(slope, expected_slope)
+    assert slope.abs().max() > 1e-3
+    grads = torch.autograd.grad((output + slope.square()).sum(), action, retain_graph=True)  # as eq. 13 needs
+    expected_grads = torch.autograd.grad((expected + expected_slope.square()).sum(), action)
+    torch.testing.assert_close(grads[0], expected_grads[0], rtol=1e-4, atol=1e-6)

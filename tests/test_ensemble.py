@@ -10,8 +10,13 @@ from torchrl_vdrl.ensemble import ensemble_denoising_loss, ensemble_location, en
 from .conftest import make_batch, make_tanh_actor
 
 
-def _members(activation=nn.Mish):
-    critics = [DiffusionCritic(DenoisingMLP(3, 2, (16, 16), activation=activation), NoiseSchedule(4)) for _ in range(3)]
+def _members(activation=nn.Mish, variance="posterior"):
+    schedule = NoiseSchedule(4, reverse_variance=variance)
+    learned = variance == "learned"
+    critics = [
+        DiffusionCritic(DenoisingMLP(3, 2, (16, 16), activation=activation, learned_variance=learned), schedule)
+        for _ in range(3)
+    ]
     for critic in critics:  # non-zero output layers, so that every layer (and the location head) matters
         nn.init.normal_(critic.denoiser.body[-1].weight, std=0.3)
         nn.init.normal_(critic.denoiser.location_net[-1].weight, std=0.3)
@@ -27,11 +32,12 @@ def _leaves(params):
     return [v for v in params.values(True, True) if v.requires_grad]
 
 
+@pytest.mark.parametrize("variance", ["posterior", "learned", "tweedie"])
 @pytest.mark.parametrize("num_samples", [1, 3])
-def test_batched_sample_matches_vmap_in_values_and_gradients(num_samples):
-    critic, params = _members()
+def test_batched_sample_matches_vmap_in_values_and_gradients(num_samples, variance):
+    critic, params = _members(variance=variance)
     obs, act = torch.randn(5, 4, 3), torch.randn(5, 4, 2, requires_grad=True)
-    noise = torch.randn(3, critic.num_steps, num_samples, 5, 4, 1)
+    noise = torch.randn(3, critic.noise_draws, num_samples, 5, 4, 1)
     results = []
     for reference in (False, True):
         out = ensemble_sample(critic, params, obs, act, num_samples, noise=noise, reference=reference)
@@ -39,15 +45,17 @@ def test_batched_sample_matches_vmap_in_values_and_gradients(num_samples):
         results.append((out, grads))
     (fast, fast_grads), (ref, ref_grads) = results
     assert fast.shape == (3, num_samples, 5, 4, 1)
+    shared = ensemble_sample(critic, params, obs, act, num_samples, coupling="shared")  # one expanded noise draw
+    assert shared.shape == fast.shape and torch.isfinite(shared).all()
     torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-4)
     for g_fast, g_ref in zip(fast_grads, ref_grads):
         torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("per_member", [False, True])
-@pytest.mark.parametrize("location_target", [False, True])
-def test_batched_denoising_loss_matches_vmap(per_member, location_target):
-    critic, params = _members()
+@pytest.mark.parametrize("location_target, variance", [(False, "posterior"), (True, "posterior"), (False, "learned")])
+def test_batched_denoising_loss_matches_vmap(per_member, location_target, variance):
+    critic, params = _members(variance=variance)
     obs, act = torch.randn(6, 3), torch.randn(6, 2)
     target = torch.randn(3, 6, 1) * 20 + 100 if per_member else torch.randn(6, 1) * 20 + 100
     fitted = None

@@ -75,3 +75,39 @@ def test_reverse_variance_is_beta_tilde_or_beta(kind):
     assert beta.reverse_coefficients[1][4] > posterior.reverse_coefficients[1][4]
     with pytest.raises(ValueError, match="reverse_variance 'tilde'.*posterior.*beta"):
         NoiseSchedule(10, reverse_variance="tilde")
+
+
+@pytest.mark.parametrize("kind", ["linear", "cosine", "vp"])
+def test_adaptive_reverse_variance_is_beta_tilde_plus_the_x0_uncertainty(kind):
+    schedule, posterior = NoiseSchedule(10, kind, reverse_variance="learned"), NoiseSchedule(10, kind)
+    assert schedule.noise_draws == 11 and posterior.noise_draws == 10  # the learned variance's last step draws noise
+    x0, x_t, noise = torch.randn(6), torch.randn(6), torch.randn(6)
+    v = torch.randn(6).exp()
+    for t in range(10):
+        beta_tilde = schedule.posterior_variance[t].double() if t else 0.0
+        coef1 = schedule.posterior_mean_coef1[t].double()
+        mean = posterior.posterior_step(x0, x_t, t, torch.zeros(6))  # the mean is DDPM's
+        step = schedule.posterior_step(x0, x_t, t, noise, v)
+        expected = mean.double() + (beta_tilde + coef1**2 * v.double()).sqrt() * noise
+        torch.testing.assert_close(step.double(), expected, rtol=1e-5, atol=1e-6)
+        # An offset of zero is N(0, 1) data's Var[x_0 | x_t] = 1 - alpha_bar_t, for which sigma_t^2 is beta_t exactly.
+        prior = schedule.x0_log_variance(torch.zeros(1), t).exp()
+        torch.testing.assert_close(prior, 1 - schedule.alphas_cumprod[t : t + 1], rtol=1e-5, atol=1e-7)
+        sigma2 = beta_tilde + coef1**2 * prior.double()
+        torch.testing.assert_close(sigma2, schedule.betas[t : t + 1].double(), rtol=1e-4, atol=1e-7)
+
+
+def test_tweedie_x0_variance_reads_the_variance_from_the_residuals_slope():
+    schedule = NoiseSchedule(10, reverse_variance="tweedie")
+    assert schedule.noise_draws == 11 and schedule.adaptive_variance and not schedule.learned_variance
+    for t in range(10):
+        ab = schedule.alphas_cumprod[t].double()
+        for s2 in (0.01, 0.3, 1.0):  # N(0, s2) data: eps_theta = sqrt(1 - ab) x_t / (ab s2 + 1 - ab), exactly
+            slope = (1 - ab).sqrt() * (1 / (ab * s2 + 1 - ab) - 1)
+            expected = s2 * (1 - ab) / (ab * s2 + 1 - ab)
+            got = schedule.tweedie_x0_variance(slope.reshape(1), t).double()
+            torch.testing.assert_close(got, expected.reshape(1), rtol=2e-3, atol=1e-7)
+        # A zero slope is N(0, 1) data's value; slopes outside [0, 1 - ab]'s preimage are clamped to its ends.
+        torch.testing.assert_close(schedule.tweedie_x0_variance(torch.zeros(1), t).double(), (1 - ab).reshape(1))
+        torch.testing.assert_close(schedule.tweedie_x0_variance(torch.tensor([-50.0]), t).double(), (1 - ab).reshape(1))
+        assert schedule.tweedie_x0_variance(torch.tensor([1e4]), t).item() == 0.0

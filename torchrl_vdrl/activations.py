@@ -108,6 +108,15 @@ def mish_and_derivative(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return y.view(x.shape), derivative.view(x.shape)
 
 
+def activation_with_tangent(activation: nn.Module, x: torch.Tensor, tangent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """An elementwise ``activation`` at ``x`` and the forward-mode product of its derivative with ``tangent``, both
+    differentiable by autograd (plain tensor ops for Mish; ``torch.func.jvp`` for any other activation)."""
+    if isinstance(activation, (Mish, nn.Mish)):
+        y, n, t = _forward(x)
+        return y, tangent * _derivative(x, n, t)
+    return torch.func.jvp(activation, (x,), (tangent,))
+
+
 class Mish(nn.Module):
     """Drop-in replacement for ``nn.Mish`` (same values), about 3x faster on CPU in eager mode."""
 

@@ -13,7 +13,8 @@ derivative), plus the clip mask and the posterior step's two coefficients. Autog
 (one matmul) and through the location head, which is outside the chain.
 
 The fast path covers :class:`~torchrl_vdrl.denoiser.DenoisingMLP` with Mish activations (the paper's) in the
-stacked ensemble, whenever the weights are detached and a gradient is asked for; anything else runs the autograd
+stacked ensemble, whenever the weights are detached and a gradient is asked for (and the reverse variance is a
+constant per step, not an adaptive one, whose noise scale depends on the action too); anything else runs the autograd
 path of :meth:`DiffusionCritic.reverse_chain`, which stays the reference (``tests/test_chain_gradient.py`` checks
 that both give the same values and gradients).
 """
@@ -133,8 +134,8 @@ def chain_by_hand(
 
     ``params`` are the stacked denoiser weights of ``torchrl_vdrl.ensemble``; shapes as there.
     """
-    if not (_enabled and torch.is_grad_enabled() and condition.requires_grad):
-        return None
+    if not (_enabled and torch.is_grad_enabled() and condition.requires_grad) or schedule.adaptive_variance:
+        return None  # (an adaptive reverse variance depends on the action too: autograd differentiates it)
     if _transformed():
         return None  # the surrounding transform differentiates the plain ops better than it traces this function
     indices = _body_layers(body)

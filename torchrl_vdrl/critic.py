@@ -108,6 +108,12 @@ class DiffusionCritic(TensorDictModuleBase):
             raise ValueError(
                 "detach_location=True needs location_regression > 0: the location head would learn from nothing."
             )
+        if schedule.learned_variance != getattr(denoiser, "learned_variance", False):
+            raise ValueError(
+                f"NoiseSchedule(reverse_variance={schedule.reverse_variance!r}) needs a denoiser "
+                f"{'with' if schedule.learned_variance else 'without'} a variance output "
+                f"(DenoisingMLP(learned_variance={schedule.learned_variance}))."
+            )
         self.in_keys = list(in_keys)
         self.out_keys = list(out_keys)
         self.denoiser = denoiser
@@ -120,6 +126,11 @@ class DiffusionCritic(TensorDictModuleBase):
     @property
     def num_steps(self) -> int:
         return self.schedule.num_steps
+
+    @property
+    def noise_draws(self) -> int:
+        """The chain's noise draws per sample: x_T and one per noisy reverse step (T, or T + 1 with an adaptive variance)."""
+        return self.schedule.noise_draws
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation, action = (tensordict.get(key) for key in self.in_keys)
@@ -138,8 +149,9 @@ class DiffusionCritic(TensorDictModuleBase):
         """Runs the reverse chain: ``num_samples`` draws of Z(s, a), shape ``[num_samples, *batch, 1]``.
 
         Differentiable with respect to ``action``, ``observation`` and the denoiser's parameters.
-        ``noise`` (``[T, num_samples, *batch, 1]``, drawn here when ``None``) fixes the chain's randomness:
-        ``noise[0]`` is x_T and ``noise[t]`` the noise of reverse step t >= 1 (step 0 adds none).
+        ``noise`` (``[noise_draws, num_samples, *batch, 1]``, drawn here when ``None``) fixes the chain's randomness:
+        ``noise[0]`` is x_T and ``noise[t]`` the noise of reverse step t >= 1 (step 0 adds none, except with an adaptive
+        reverse variance, whose last step draws ``noise[T]``).
         ``target=True`` de-normalises with the target copies' statistics (see ``ReturnNormalizer``): for a
         critic whose weights are the target (Polyak-averaged) weights.
         """
@@ -149,7 +161,7 @@ class DiffusionCritic(TensorDictModuleBase):
         time_features = self.denoiser.time_features(steps)  # [T, width], one row per step index
         if noise is None:
             noise = torch.randn(
-                self.num_steps, num_samples, *condition.shape[:-1], 1, device=condition.device, dtype=condition.dtype
+                self.noise_draws, num_samples, *condition.shape[:-1], 1, device=condition.device, dtype=condition.dtype
             )
         location = self.denoiser.location(observation, action)
         return self.reverse_chain(self.denoiser, condition, time_features, noise, target=target, location=location)
@@ -172,15 +184,51 @@ class DiffusionCritic(TensorDictModuleBase):
         schedule = self.schedule
         x = noise[0]  # u_T: the chain runs on u = x - m(s, a), see the module doc
         for t in reversed(range(schedule.num_steps)):
-            residual = denoiser.denoise(x, condition + time_features[t])
+            features = condition + time_features[t]
+            x0_variance = None
+            if schedule.reverse_variance == "tweedie":  # the residual's slope in x_t, by forward-mode differentiation
+                output, slope = self.denoise_with_slope(denoiser, x, features)
+                x0_variance = schedule.tweedie_x0_variance(slope, t)
+            else:
+                output = denoiser.denoise(x, features)
+            residual, variance_output = self.split_output(output)
+            if variance_output is not None:
+                # Capped at N(0, 1) data's Var[x_0 | x_t] = 1 - ab_t, so that sigma_t^2 lies between DDPM's beta-tilde_t
+                # and beta_t and the first steps, where the x_0 error is the model's (amplified by 1 / sqrt(ab_T) ~ 200),
+                # not the law's, do not widen the chain. A heuristic: averaged over x_t no law of unit variance exceeds
+                # it (the Gaussian attains it), but between the modes of a multimodal law Var[x_0 | x_t] can, and there
+                # the cap narrows the step (tweedie_x0_variance clamps alike).
+                x0_variance = schedule.x0_log_variance(variance_output.clamp(max=0.0), t).exp()
             # x_0 implied by eps_theta = sqrt(1 - ab_t) x_t + residual (see noise_prediction), folded:
             # (x_t - sqrt(1 - ab_t) eps_theta) / sqrt(ab_t) = sqrt(ab_t) x_t - sqrt((1 - ab_t) / ab_t) residual
             sqrt_ab, sqrt_ratio = schedule.reverse_coefficients[t][:2]
-            x0 = torch.add(x * sqrt_ab, residual, alpha=-sqrt_ratio)
-            if self.clip_denoised is not None:
-                x0 = x0.clamp(-self.clip_denoised, self.clip_denoised)
-            x = schedule.posterior_step(x0, x, t, noise[t])
+            x0 = self.clip(torch.add(x * sqrt_ab, residual, alpha=-sqrt_ratio))
+            if x0_variance is None:
+                x = schedule.posterior_step(x0, x, t, noise[t])
+            else:  # an adaptive variance's last step draws noise too, the chain's last draw
+                x = schedule.posterior_step(x0, x, t, noise[t] if t else noise[schedule.num_steps], x0_variance)
         return self.to_returns(x, location, target=target)
+
+    @staticmethod
+    def denoise_with_slope(denoiser, x: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The denoiser's output at ``x`` and its derivative in ``x``: by the denoiser's own forward mode where it has
+        one (:meth:`DenoisingMLP.denoise_with_slope`, 2-3x faster on CPU), else ``torch.func.jvp``."""
+        if hasattr(denoiser, "denoise_with_slope"):
+            return denoiser.denoise_with_slope(x, features)
+        # (contiguous: x_T of critics sharing their noise is one expanded draw, which jvp cannot make dual)
+        x = x.contiguous()
+        return torch.func.jvp(lambda x_t: denoiser.denoise(x_t, features), (x,), (torch.ones_like(x),))
+
+    def clip(self, x0: torch.Tensor) -> torch.Tensor:
+        """The predicted x_0 clamped to +-``clip_denoised`` (unchanged when it is ``None``)."""
+        return x0 if self.clip_denoised is None else x0.clamp(-self.clip_denoised, self.clip_denoised)
+
+    def split_output(self, output: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The denoiser's output as (noise residual, log-variance offset); the second is ``None`` without a learned
+        variance."""
+        if not self.schedule.learned_variance:
+            return output, None
+        return output[..., :1], output[..., 1:]
 
     def to_returns(self, u: torch.Tensor, location: torch.Tensor | None, target: bool = False) -> torch.Tensor:
         """The chain's output u_0 shifted by ``location`` (m(s, a), when the denoiser has one) and mapped back to raw
@@ -223,8 +271,34 @@ class DiffusionCritic(TensorDictModuleBase):
         if noise is None:
             noise = torch.randn_like(y)
         x_t = self.schedule.q_sample(chain_u, t.unsqueeze(-1), noise)
-        residual = self.denoiser(x_t, t, observation, action)
-        return self.loss_terms((self.noise_prediction(x_t, t.unsqueeze(-1), residual) - noise).square().sum(-1), error)
+        output = self.denoiser(x_t, t, observation, action)
+        return self.denoising_terms(x_t, t.unsqueeze(-1), output, noise, chain_u, error)
+
+    def denoising_terms(
+        self,
+        x_t: torch.Tensor,
+        t: torch.Tensor,
+        output: torch.Tensor,
+        noise: torch.Tensor,
+        chain_u: torch.Tensor,
+        error: torch.Tensor,
+    ) -> torch.Tensor:
+        """The per-element loss from the denoiser's ``output`` at (x_t, t): eq. 10's squared noise error, with a learned
+        variance its Gaussian negative log-likelihood of the x_0 error, and the location regression (:meth:`loss_terms`).
+
+        The variance term, 0.5 (e^2 / v + log v) with e = u - clip(x-hat_0) (the chain's variable minus the denoised
+        x_0 the reverse step uses, both detached), is minimised by v = E[e^2 | x_t, t, s, a], in a loss whose gradient
+        has the same scale whatever the return law's width (a squared error on
+        v would not: narrow laws would learn nothing). Its gradient reaches neither the noise residual's output nor u:
+        only the variance output and the trunk the two outputs share. NPR-DPM (Bao et al., 2022) fits the same moment."""
+        residual, variance_output = self.split_output(output)
+        eps = self.noise_prediction(x_t, t, residual)
+        loss = (eps - noise).square().sum(-1)
+        if variance_output is not None:
+            x0_error = (chain_u - self.clip(self.schedule.predict_start(x_t, t, eps))).detach()
+            log_variance = self.schedule.x0_log_variance(variance_output, t)
+            loss = loss + 0.5 * (x0_error.square() * (-log_variance).exp() + log_variance).sum(-1)
+        return self.loss_terms(loss, error)
 
     def centre(
         self, y: torch.Tensor, location: torch.Tensor | None, location_y: torch.Tensor | None = None

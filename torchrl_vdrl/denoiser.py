@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from .activations import Mish
+from .activations import Mish, activation_with_tangent
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -59,6 +59,9 @@ class DenoisingMLP(nn.Module):
         location_init: how m(s, a)'s output layer starts: ``"zero"`` (an untrained critic is centred on the
             normaliser's mean) or ``"default"`` (PyTorch's default init, as every other layer, so that m's
             hidden layers get a gradient from the first update).
+        learned_variance: a second output beside the noise residual, the log of Var[x_0 | x_t] relative to N(0, 1)
+            data's, for ``NoiseSchedule(reverse_variance="learned")`` (see :class:`DiffusionCritic`); outputs are
+            then ``[..., 2]``: residual, log-variance offset.
 
     Examples:
         >>> net = DenoisingMLP(observation_dim=3, action_dim=2)
@@ -76,6 +79,7 @@ class DenoisingMLP(nn.Module):
         time_embed_dim: int = 16,
         location_head: bool = True,
         location_init: str = "zero",
+        learned_variance: bool = False,
     ) -> None:
         super().__init__()
         if location_init not in LOCATION_INITS:
@@ -89,6 +93,7 @@ class DenoisingMLP(nn.Module):
             raise ValueError(f"num_cells must be a non-empty sequence of positive integers, got {num_cells!r}.")
         self.observation_dim = observation_dim
         self.action_dim = action_dim
+        self.learned_variance = bool(learned_variance)
         width = num_cells[0]
         self.time_embedding = nn.Sequential(
             SinusoidalTimeEmbedding(time_embed_dim),
@@ -103,7 +108,7 @@ class DenoisingMLP(nn.Module):
         layers: list[nn.Module] = [activation()]
         for w_in, w_out in zip(num_cells[:-1], num_cells[1:]):
             layers += [nn.Linear(w_in, w_out), activation()]
-        layers.append(nn.Linear(num_cells[-1], 1))
+        layers.append(nn.Linear(num_cells[-1], 2 if self.learned_variance else 1))
         self.body = nn.Sequential(*layers)
         self.location_net: nn.Sequential | None = None
         if location_head:
@@ -178,6 +183,19 @@ class DenoisingMLP(nn.Module):
         The x_t block of the first layer has one input: an outer product, one fused multiply-add.
         """
         return self.body(torch.addcmul(features, x_t, self.input_layer.weight.view(-1)))
+
+    def denoise_with_slope(self, x_t: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``denoise`` and its derivative in ``x_t`` (forward mode by hand: one extra product per layer; what
+        ``NoiseSchedule(reverse_variance="tweedie")`` reads the x_0 variance from), both differentiable by autograd."""
+        weight = self.input_layer.weight.view(-1)
+        h = torch.addcmul(features, x_t, weight)
+        tangent = weight.expand_as(h)
+        for layer in self.body:
+            if isinstance(layer, nn.Linear):
+                h, tangent = layer(h), torch.nn.functional.linear(tangent, layer.weight)
+            else:
+                h, tangent = activation_with_tangent(layer, h, tangent)
+        return h, tangent
 
     def forward(
         self, x_t: torch.Tensor, t: torch.Tensor, observation: torch.Tensor, action: torch.Tensor

@@ -29,6 +29,7 @@ import torch
 from tensordict import TensorDictBase
 
 from ._checks import check_count
+from .activations import activation_with_tangent
 from .chain_gradient import chain_by_hand
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP
@@ -44,7 +45,7 @@ class _StackedDenoisingMLP:
     unmoved, initial tensors.
 
     Shapes: ``condition`` ``[N, 1, B, W]``; ``time_features`` ``[T, N, 1, 1, W]`` (``time_table``
-    ``[N, T, W]``); ``denoise`` takes x ``[N, K, B, 1]`` and returns ``[N, K, B, 1]``.
+    ``[N, T, W]``); ``denoise`` takes x ``[N, K, B, 1]`` and returns ``[N, K, B, outputs]`` (2 with a learned variance).
     """
 
     def __init__(self, module: DenoisingMLP, params: TensorDictBase) -> None:
@@ -95,7 +96,21 @@ class _StackedDenoisingMLP:
                 h = self._linear(("body", str(index)), h)
             else:
                 h = layer(h)
-        return h.view(n, k, b, 1)
+        return h.view(n, k, b, -1)
+
+    def denoise_with_slope(self, x_t: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``denoise`` and its derivative in ``x_t``, as :meth:`DenoisingMLP.denoise_with_slope`."""
+        n, k, b, _ = x_t.shape
+        weight = self.params.get(("input_layer", "weight")).view(n, 1, 1, -1)
+        h = torch.addcmul(features, x_t, weight).reshape(n, k * b, -1)
+        tangent = weight.view(n, 1, -1).expand_as(h)
+        for index, layer in enumerate(self.module.body):
+            if isinstance(layer, torch.nn.Linear):
+                h = self._linear(("body", str(index)), h)
+                tangent = torch.bmm(tangent, self.params.get(("body", str(index), "weight")).transpose(-1, -2))
+            else:
+                h, tangent = activation_with_tangent(layer, h, tangent)
+        return h.view(n, k, b, -1), tangent.view(n, k, b, -1)
 
 
 def check_coupling(coupling: str) -> None:
@@ -123,7 +138,7 @@ def ensemble_sample(
     """Return samples of every member, shape ``[N, num_samples, *batch, 1]``.
 
     ``params`` holds the N members' denoiser weights, stacked along dim 0; ``noise``
-    (``[N, T, num_samples, *batch, 1]``) is drawn when ``None``, one draw shared by all members with
+    (``[N, critic.noise_draws, num_samples, *batch, 1]``) is drawn when ``None``, one draw shared by all members with
     ``coupling="shared"`` (see the module doc). ``target=True``: the params are target copies,
     de-normalised with the target statistics. ``reference=True`` takes the vmap path, whose ``torch.vmap``
     runs with ``randomness`` (the loss's ``vmap_randomness``): the chain's noise is drawn outside, so only a
@@ -135,7 +150,7 @@ def ensemble_sample(
     batch = observation.shape[:-1]
     if noise is None:
         members = 1 if coupling == "shared" else n
-        noise = torch.randn(members, critic.num_steps, num_samples, *batch, 1, device=observation.device, dtype=observation.dtype)
+        noise = torch.randn(members, critic.noise_draws, num_samples, *batch, 1, device=observation.device, dtype=observation.dtype)
         noise = noise.expand(n, *noise.shape[1:])
     if reference or not isinstance(critic.denoiser, DenoisingMLP):
 
@@ -148,7 +163,7 @@ def ensemble_sample(
     flat_observation, flat_action = _flat(observation, action)
     steps = torch.arange(critic.num_steps, device=observation.device)
     time_features = stacked.time_table(steps).transpose(0, 1).unsqueeze(2).unsqueeze(2)  # [T, N, 1, 1, W]
-    flat_noise = noise.reshape(n, critic.num_steps, num_samples, -1, 1).transpose(0, 1)  # [T, N, K, B, 1]
+    flat_noise = noise.reshape(n, critic.noise_draws, num_samples, -1, 1).transpose(0, 1)  # [T (+1), N, K, B, 1]
     condition = stacked.condition(flat_observation, flat_action)
     location = stacked.location(flat_observation, flat_action)
     chain = chain_by_hand(
@@ -251,6 +266,5 @@ def ensemble_denoising_loss(
     table = stacked.time_table(steps)  # [N, T, W]
     time_features = torch.gather(table, 1, t.reshape(n, -1, 1).expand(-1, -1, table.shape[-1]))
     features = stacked.condition(flat_observation, flat_action) + time_features.unsqueeze(1)
-    residual = stacked.denoise(x_t, features)
-    loss = critic.loss_terms((critic.noise_prediction(x_t, flat_t, residual) - flat_noise).square().sum(-1), error)
+    loss = critic.denoising_terms(x_t, flat_t, stacked.denoise(x_t, features), flat_noise, chain_u, error)
     return loss.view(n, *batch)

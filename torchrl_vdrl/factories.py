@@ -168,6 +168,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
             time_embed_dim=diffusion.time_embed_dim,
             location_head=diffusion.location_head,
             location_init=diffusion.location_init,
+            learned_variance=diffusion.get("reverse_variance", "posterior") == "learned",
         ),
         NoiseSchedule(diffusion.steps, diffusion.schedule, diffusion.get("reverse_variance", "posterior")),
         normalizer=ReturnNormalizer(momentum=diffusion.normalizer_momentum, enabled=diffusion.normalize_returns),

@@ -302,7 +302,8 @@ def make_diffusion_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256), *
         critic.pop("steps", 10), critic.pop("schedule", "cosine"), critic.pop("reverse_variance", "posterior")
     )
     normalizer = ReturnNormalizer(**critic.pop("normalizer", {}))
-    net = DiffusionCritic(DenoisingMLP(mdp.observation_dim, mdp.action_dim, tuple(num_cells), **(denoiser or {})),
+    denoiser = {"learned_variance": schedule.learned_variance, **(denoiser or {})}
+    net = DiffusionCritic(DenoisingMLP(mdp.observation_dim, mdp.action_dim, tuple(num_cells), **denoiser),
                           schedule, normalizer=normalizer, **critic)
     return VDRLLoss(mdp.policy(), net, entropy=False, gamma=mdp.gamma, check_finite=False, **(loss or {}))
 
@@ -557,7 +558,7 @@ class PolicyEvaluation:
         """The curvature ratio of the estimate the actor differentiates (min over critics of the sample mean), on
         common random numbers: one draw of every chain's noise, reused at a - h, a and a + h."""
         observation, action = _scored_points(observation, action)
-        noise = torch.randn(params.batch_size[0], loss.critic.num_steps, self.num_samples, observation.shape[0], 1)
+        noise = torch.randn(params.batch_size[0], loss.critic.noise_draws, self.num_samples, observation.shape[0], 1)
         if loss.coupling == "shared":
             noise = noise[:1].expand_as(noise)
         with torch.no_grad():

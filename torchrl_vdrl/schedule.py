@@ -20,8 +20,10 @@ from torch import nn
 from ._checks import check_count
 
 SCHEDULE_KINDS = ("linear", "cosine", "vp")
-# sigma_t^2 of the reverse step: DDPM's two choices, the posterior's beta-tilde_t (its lower bound) or beta_t (its upper)
-REVERSE_VARIANCES = ("posterior", "beta")
+# sigma_t^2 of the reverse step: DDPM's two choices, the posterior's beta-tilde_t (its lower bound) or beta_t (its upper),
+# or beta-tilde_t plus coef1_t^2 Var[x_0 | x_t] (posterior_step), with Var[x_0 | x_t] learned by a second denoiser output
+# ("learned", Bao et al., 2022) or read from the denoiser's slope in x_t ("tweedie", Tweedie's second-order formula)
+REVERSE_VARIANCES = ("posterior", "beta", "learned", "tweedie")
 
 
 def _betas(num_steps: int, kind: str) -> torch.Tensor:
@@ -46,7 +48,13 @@ class NoiseSchedule(nn.Module):
 
     ``reverse_variance`` sets sigma_t^2 of the reverse steps: ``"posterior"`` (beta-tilde_t, DDPM's and Diffusion-QL's
     choice, the default) or ``"beta"`` (beta_t, DDPM's other choice; ours, an ablation: at T = 10 the first
-    under-disperses and the second over-disperses a fitted return law, and eq. 11's bootstrap compounds either).
+    under-disperses and the second over-disperses a fitted return law, and eq. 11's bootstrap compounds either), or
+    ``"learned"`` or ``"tweedie"`` (ours, ablations): the variance of x_{t-1} given x_t itself, beta-tilde_t +
+    coef1_t^2 v_t with v_t = Var[x_0 | x_t], exact for a Gaussian return law at any T; their last step draws noise
+    too (``noise_draws`` = T + 1). ``"learned"``: v_t is a second denoiser output (``DenoisingMLP(learned_variance=
+    True)``) fitted to the squared x_0 error, the optimal Gaussian step of Bao et al. (2022, "Estimating the optimal
+    covariance with imperfect mean"), which counts the fit's own error as width; ``"tweedie"``: v_t from the slope of
+    the noise prediction in x_t (:meth:`tweedie_x0_variance`), no parameter and no loss term.
 
     Every coefficient is a float32 buffer of shape ``[num_steps]``, computed once in float64:
 
@@ -79,6 +87,11 @@ class NoiseSchedule(nn.Module):
         self.num_steps = num_steps
         self.kind = kind
         self.reverse_variance = reverse_variance
+        self.learned_variance = reverse_variance == "learned"
+        # sigma_t from Var[x_0 | x_t] per element (learned or tweedie) rather than a constant per step
+        self.adaptive_variance = reverse_variance in ("learned", "tweedie")
+        # One draw for x_T and one per noisy reverse step: DDPM's last step adds none, an adaptive variance's does.
+        self.noise_draws = num_steps + 1 if self.adaptive_variance else num_steps
 
         betas = _betas(num_steps, kind)
         alphas = 1 - betas
@@ -99,6 +112,8 @@ class NoiseSchedule(nn.Module):
             "posterior_log_variance_clipped": posterior_variance.clamp_min(1e-20).log(),
             "posterior_mean_coef1": betas * alphas_cumprod_prev.sqrt() / (1 - alphas_cumprod),
             "posterior_mean_coef2": (1 - alphas_cumprod_prev) * alphas.sqrt() / (1 - alphas_cumprod),
+            # log Var[x_0 | x_t] for N(0, 1) data: the learned variance's prior, as eps_theta's prior term is eps's
+            "log_one_minus_alphas_cumprod": (1 - alphas_cumprod).log(),
         }
         for name, value in coefficients.items():
             self.register_buffer(name, value.float())
@@ -114,6 +129,7 @@ class NoiseSchedule(nn.Module):
             )
             for t in range(num_steps)
         ]
+        self.reverse_variances: list[float] = posterior_variance.tolist()  # beta-tilde_t, the learned variance's floor
 
     def _reverse_std(self, coefficients: dict[str, torch.Tensor], t: int) -> float:
         """sigma_t of reverse step t (none at the last, t = 0). DDPM (Ho et al., sec. 3.2) allows beta-tilde_t, exact for a
@@ -125,6 +141,22 @@ class NoiseSchedule(nn.Module):
             return coefficients["betas"][t].sqrt().item()
         return (0.5 * coefficients["posterior_log_variance_clipped"][t]).exp().item()
 
+    def x0_log_variance(self, output: torch.Tensor, t: torch.Tensor | int) -> torch.Tensor:
+        """log Var[x_0 | x_t] from the denoiser's variance output at step index ``t``: log(1 - alpha_bar_t) + output, so
+        that an output layer at zero gives N(0, 1) data's exact value (and an untrained critic samples N(0, 1))."""
+        return output + self.log_one_minus_alphas_cumprod[t]
+
+    def tweedie_x0_variance(self, slope: torch.Tensor, t: int) -> torch.Tensor:
+        """Var[x_0 | x_t] at step index ``t`` from ``slope`` = d residual / d x_t, the slope of the denoiser's output
+        (eps_theta = sqrt(1 - ab_t) x_t + residual, see ``DiffusionCritic.noise_prediction``) in x_t.
+
+        Tweedie's formulas for x_t = sqrt(ab) x_0 + sqrt(1 - ab) eps give E[x_0 | x_t] from the score and Var[x_0 | x_t] =
+        (1 - ab) / ab (1 + (1 - ab) d^2 log p(x_t) / dx_t^2), and the noise prediction is -sqrt(1 - ab) times the score:
+        Var[x_0 | x_t] = (1 - ab) (1 - sqrt(1 - ab) / ab * slope). A residual of zero gives N(0, 1) data's 1 - ab. Clamped
+        to [0, 1 - ab], as the learned variance is (see ``DiffusionCritic.reverse_chain``)."""
+        ab = self.reverse_coefficients[t][0] ** 2
+        return ((1 - ab) * (1 - (1 - ab) ** 0.5 / ab * slope)).clamp(0.0, 1 - ab)
+
     def q_sample(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """Draws x_t ~ q(x_t | x_0) (eq. 6): sqrt(alpha_bar_t) x_0 + sqrt(1 - alpha_bar_t) eps."""
         return self.sqrt_alphas_cumprod[t] * x0 + self.sqrt_one_minus_alphas_cumprod[t] * noise
@@ -134,11 +166,27 @@ class NoiseSchedule(nn.Module):
         return self.sqrt_recip_alphas_cumprod[t] * x_t - self.sqrt_recipm1_alphas_cumprod[t] * eps
 
     def posterior_step(
-        self, x0: torch.Tensor, x_t: torch.Tensor, t: int, noise: torch.Tensor
+        self,
+        x0: torch.Tensor,
+        x_t: torch.Tensor,
+        t: int,
+        noise: torch.Tensor | None,
+        x0_variance: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """One reverse step (eq. 4): a draw of x_{t-1} ~ q(x_{t-1} | x_t, x_0); the last step adds no noise."""
+        """One reverse step (eq. 4): a draw of x_{t-1} ~ q(x_{t-1} | x_t, x_0); without ``x0_variance`` the last step adds
+        no noise.
+
+        With ``x0_variance`` (an adaptive ``reverse_variance``; v = Var[x_0 | x_t], broadcast against ``x0``) the step
+        draws from the Gaussian with the mean and variance of x_{t-1} given x_t: x_{t-1} given (x_t, x_0) is
+        N(coef1 x_0 + coef2 x_t, beta-tilde_t), so by total variance its variance given x_t alone is beta-tilde_t +
+        coef1_t^2 v, the last step (beta-tilde = 0, coef1 = 1) included. For v <= 1 - alpha_bar_t (N(0, 1) data's value)
+        that lies between DDPM's two choices, beta-tilde_t and beta_t."""
         _, _, coef1, coef2, sigma = self.reverse_coefficients[t]
         mean = torch.add(x0 * coef1, x_t, alpha=coef2)
+        if x0_variance is not None:
+            # clamp_min: a zero variance at the last step would make the square root's gradient infinite
+            std = (x0_variance * coef1**2 + self.reverse_variances[t]).clamp_min(1e-12).sqrt()
+            return mean.addcmul_(std, noise)
         return mean if t == 0 else mean.add_(noise, alpha=sigma)
 
     def extra_repr(self) -> str:
