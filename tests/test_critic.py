@@ -337,9 +337,10 @@ def test_untrained_adaptive_variance_critic_samples_exactly_standard_normal(vari
     # an untrained critic samples N(0, 1) around the running mean, not the ~0.8 of it that beta-tilde steps give.
     torch.manual_seed(0)
     learned = variance == "learned"
-    critic = DiffusionCritic(DenoisingMLP(3, 2, learned_variance=learned), NoiseSchedule(10, reverse_variance=variance))
+    denoiser = DenoisingMLP(3, 2, (32, 32), learned_variance=learned)
+    critic = DiffusionCritic(denoiser, NoiseSchedule(10, reverse_variance=variance))
     critic.normalizer.update_(torch.tensor([[90.0], [110.0]]))  # loc 100, scale 10
-    observation, action = torch.randn(20_000, 3), torch.randn(20_000, 2)
+    observation, action = torch.randn(12_000, 3), torch.randn(12_000, 2)  # the std's standard error: 0.65%
     z = critic.sample(observation, action)
     assert z.mean().item() == pytest.approx(100, abs=0.3)
     assert z.std().item() == pytest.approx(10.0, rel=0.02)
