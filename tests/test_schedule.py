@@ -111,3 +111,12 @@ def test_tweedie_x0_variance_reads_the_variance_from_the_residuals_slope():
         torch.testing.assert_close(schedule.tweedie_x0_variance(torch.zeros(1), t).double(), (1 - ab).reshape(1))
         torch.testing.assert_close(schedule.tweedie_x0_variance(torch.tensor([-50.0]), t).double(), (1 - ab).reshape(1))
         assert schedule.tweedie_x0_variance(torch.tensor([1e4]), t).item() == 0.0
+
+
+def test_the_learned_variances_prior_is_not_in_the_state_dict():
+    # A derived constant: keeping it out of the state dict lets checkpoints written before it existed load.
+    schedule = NoiseSchedule(10, reverse_variance="learned")
+    assert "log_one_minus_alphas_cumprod" not in schedule.state_dict()
+    assert set(schedule.state_dict()) == set(NoiseSchedule(10).state_dict())
+    NoiseSchedule(10, reverse_variance="learned").load_state_dict(NoiseSchedule(10).state_dict())  # strict
+    assert schedule.double().log_one_minus_alphas_cumprod.dtype == torch.float64  # still a buffer: moves with the module

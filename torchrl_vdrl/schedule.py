@@ -112,11 +112,12 @@ class NoiseSchedule(nn.Module):
             "posterior_log_variance_clipped": posterior_variance.clamp_min(1e-20).log(),
             "posterior_mean_coef1": betas * alphas_cumprod_prev.sqrt() / (1 - alphas_cumprod),
             "posterior_mean_coef2": (1 - alphas_cumprod_prev) * alphas.sqrt() / (1 - alphas_cumprod),
-            # log Var[x_0 | x_t] for N(0, 1) data: the learned variance's prior, as eps_theta's prior term is eps's
-            "log_one_minus_alphas_cumprod": (1 - alphas_cumprod).log(),
         }
         for name, value in coefficients.items():
             self.register_buffer(name, value.float())
+        # log Var[x_0 | x_t] for N(0, 1) data: the learned variance's prior, as eps_theta's prior term is eps's. Not in
+        # the state dict (a constant of the schedule), so that checkpoints of earlier versions still load.
+        self.register_buffer("log_one_minus_alphas_cumprod", (1 - alphas_cumprod).log().float(), persistent=False)
         # The reverse chain runs a Python loop over t: plain floats, computed once in float64, spare it
         # a tensor indexing and a broadcast per coefficient and step (and are constants to torch.compile).
         self.reverse_coefficients: list[tuple[float, float, float, float, float]] = [
