@@ -159,6 +159,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
             in_keys=["observation", "action"],
         )
     diffusion = cfg.diffusion
+    schedule = NoiseSchedule(diffusion.steps, diffusion.schedule, diffusion.get("reverse_variance", "posterior"))
     critic = DiffusionCritic(
         DenoisingMLP(
             obs_dim,
@@ -168,9 +169,9 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
             time_embed_dim=diffusion.time_embed_dim,
             location_head=diffusion.location_head,
             location_init=diffusion.location_init,
-            learned_variance=diffusion.get("reverse_variance", "posterior") == "learned",
+            learned_variance=schedule.learned_variance,
         ),
-        NoiseSchedule(diffusion.steps, diffusion.schedule, diffusion.get("reverse_variance", "posterior")),
+        schedule,
         normalizer=ReturnNormalizer(momentum=diffusion.normalizer_momentum, enabled=diffusion.normalize_returns),
         clip_denoised=diffusion.clip_denoised,
         location_regression=diffusion.location_regression,
