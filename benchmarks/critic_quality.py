@@ -18,6 +18,10 @@ min over critics of the mean of ``eval.q_samples`` samples; SAC, TD3: the min of
   actions right), averaged over states; ``profile_slope``: the least-squares slope of Q_est's action profile on Q_MC's
   (1: the right amplitude); ``end_sign``: how often the critic gets the sign of Q(a_last) - Q(a_first) right;
 - ``greedy_regret``: Q_MC of the best action minus Q_MC of the action the critic rates best;
+- ``range``, ``true_range``: max - min over a state's actions of Q_est and of Q_MC, averaged over states: how much
+  the critic's profile moves against how much Q moves;
+- VDRL with a location head adds ``location_bias``, ``location_rank_corr``, ``location_profile_slope`` and
+  ``location_range``: the same for min over critics of the locations m_i(s, a), the mean the samples centre on;
 - ``state_corr``, ``state_slope``: the same across states, of the mean over the actions;
 - ``terminal_bias`` (with ``--near-termination``): Q_est - r at the terminating transitions among the latest
   3 000, where the target is the reward alone, exactly;
@@ -46,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchrl_vdrl.checkpoint import checkpoint_dir, load_checkpoint  # noqa: E402
-from torchrl_vdrl.ensemble import ensemble_sample  # noqa: E402
+from torchrl_vdrl.ensemble import ensemble_location, ensemble_sample  # noqa: E402
 from torchrl_vdrl.factories import (  # noqa: E402
     make_actor,
     make_critic,
@@ -123,6 +127,8 @@ def profile_figures(estimate: torch.Tensor, truth: torch.Tensor) -> dict[str, fl
         "greedy_regret": (truth.max(1).values - picked).mean().item(),
         "state_corr": torch.corrcoef(torch.stack([state_e, state_m]))[0, 1].item(),
         "state_slope": ((state_e * state_m).sum() / (state_m * state_m).sum()).item(),
+        "range": (estimate.max(1).values - estimate.min(1).values).mean().item(),
+        "true_range": (truth.max(1).values - truth.min(1).values).mean().item(),
     }
 
 
@@ -196,6 +202,12 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
         with torch.no_grad():
             samples = ensemble_sample(loss.critic, loss.value_network_params, observations, actions, 16, coupling=loss.coupling)
         row["spread"] = samples.std(1).mean().item()
+        if getattr(loss.critic.denoiser, "location_net", None) is not None:
+            # The mean the samples centre on, against the same truth: does the location know Q better than the chain?
+            with torch.no_grad():
+                location = ensemble_location(loss.critic, loss.value_network_params, observations, actions)
+            figures = profile_figures(location.min(0).values.view(args.states, -1), truth.view(args.states, -1))
+            row.update({f"location_{k}": figures[k] for k in ("bias", "rank_corr", "profile_slope", "range")})
     return row
 
 

@@ -1,4 +1,5 @@
 import importlib.util
+import os
 import sys
 from pathlib import Path
 from types import ModuleType, SimpleNamespace
@@ -14,6 +15,13 @@ from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule
 OBS_DIM, ACT_DIM = 3, 2
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "vdrl.py"
+
+# Under pytest-xdist (README's test command runs two workers on the 2-core CI machine) each worker gets one core:
+# one torch thread per worker, and the recipe's subprocesses inherit OMP_NUM_THREADS, so that the workers do not
+# oversubscribe the cores (the suite's tensors are small: its time is per-op overhead, which parallelises by process).
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def load_script(path: Path, name: str) -> ModuleType:

@@ -41,3 +41,19 @@ def test_steps_to_termination_counts_back_from_each_termination_only():
     steps = critic_quality.steps_to_termination(transitions).tolist()
     assert steps[:4] == [3, 2, 1, 0]
     assert all(s >= 1 << 30 for s in steps[4:])
+
+
+def test_profile_figures_compare_the_critics_action_profile_with_the_truths():
+    critic_quality = load_benchmark("critic_quality")
+    truth = torch.tensor([[0.0, 1.0, 2.0], [5.0, 4.0, 3.0]])
+    # Twice the truth's profile, shifted by +1: right ranking, twice the amplitude, greedy choice exact.
+    estimate = 2 * (truth - truth.mean(1, keepdim=True)) + truth.mean(1, keepdim=True) + 1
+    figures = critic_quality.profile_figures(estimate, truth)
+    assert figures["bias"] == pytest.approx(1.0)
+    assert figures["rank_corr"] == pytest.approx(1.0, abs=1e-6)
+    assert figures["profile_slope"] == pytest.approx(2.0)
+    assert figures["greedy_regret"] == 0.0
+    assert (figures["range"], figures["true_range"]) == pytest.approx((4.0, 2.0))
+    flipped = critic_quality.profile_figures(estimate.flip(1), truth)  # the profile reversed in a: ranked wrong
+    assert flipped["rank_corr"] == pytest.approx(-1.0, abs=1e-6) and flipped["greedy_regret"] == pytest.approx(2.0)
+    assert flipped["end_sign"] == 0.0 and flipped["range"] == pytest.approx(4.0)

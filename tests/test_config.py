@@ -51,6 +51,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.location_init=normal", "diffusion.location_init"),
         ("diffusion.location_target=mean", "diffusion.location_target"),
         ("diffusion.reverse_variance=tilde", "diffusion.reverse_variance"),
+        ("diffusion.noise_loss=huber", "diffusion.noise_loss"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         ("algo.policy_delay=0", "algo.policy_delay"),
@@ -58,6 +59,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("algo.targets_per_transition=0", "algo.targets_per_transition"),
         ("algo.target_policy=behaviour", "algo.target_policy"),
         ("algo.actor_critics=critics", "algo.actor_critics"),
+        ("algo.actor_value=mean", "algo.actor_value"),
         pytest.param("device=cuda", "device", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")),
         ("device=tpu", "device"),
         ("network.critic_activation=swish2", "network.critic_activation"),
@@ -93,6 +95,12 @@ def test_expected_location_target_without_a_location_regression_is_refused():
     with pytest.raises(ConfigError, match="diffusion.location_target=expected needs diffusion.location_regression > 0"):
         validate_config(config("diffusion.location_target=expected"))
     validate_config(config("diffusion.location_target=expected", "diffusion.location_regression=1.0"))  # accepted
+
+
+def test_actor_on_the_location_without_a_location_head_is_refused():
+    with pytest.raises(ConfigError, match="actor_value=location needs diffusion.location_head=true"):
+        validate_config(config("algo.actor_value=location", "diffusion.location_head=false"))
+    validate_config(config("algo.actor_value=location"))  # accepted
 
 
 def test_location_regression_without_a_location_head_is_refused():
@@ -152,3 +160,19 @@ def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
         env.close()
     assert critic.schedule.reverse_variance == "learned" and critic.noise_draws == cfg.diffusion.steps + 1
     assert critic.denoiser.learned_variance and critic.denoiser.body[-1].out_features == 2
+
+
+@pytest.mark.parametrize("loss_function", ["smooth_l1", "l2"])
+def test_sac_critic_loss_function_reaches_torchrls_sacloss(loss_function):
+    from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss
+
+    cfg = config("algo=sac", "env=InvertedPendulum", f"algo.loss_function={loss_function}")
+    validate_config(cfg)
+    env = make_env(cfg, 0)
+    try:
+        loss, _ = make_loss(cfg, make_actor(cfg, env, torch.device("cpu")), make_critic(cfg, env, torch.device("cpu")))
+    finally:
+        env.close()
+    assert loss.loss_function == loss_function
+    with pytest.raises(ConfigError, match="config key algo.loss_function='huber'.*must be one of"):
+        validate_config(config("algo=sac", "algo.loss_function=huber"))

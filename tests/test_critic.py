@@ -409,3 +409,19 @@ def test_denoise_with_slope_is_the_jvp_of_denoise(activation):
     grads = torch.autograd.grad((output + slope.square()).sum(), action, retain_graph=True)  # as eq. 13 needs
     expected_grads = torch.autograd.grad((expected + expected_slope.square()).sum(), action)
     torch.testing.assert_close(grads[0], expected_grads[0], rtol=1e-4, atol=1e-6)
+
+
+def test_smooth_l1_noise_loss_is_eq_10_below_one_and_linear_beyond():
+    torch.manual_seed(0)
+    critics = {kind: DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(10), noise_loss=kind)
+               for kind in ("l2", "smooth_l1")}
+    critics["smooth_l1"].load_state_dict(critics["l2"].state_dict())
+    obs, act = torch.randn(64, 3), torch.randn(64, 2)
+    target, t, noise = torch.randn(64, 1) * 3, torch.randint(0, 10, (64,)), torch.randn(64, 1)
+    losses = {kind: critic.denoising_loss(obs, act, target, t=t, noise=noise, update_normalizer=False)
+              for kind, critic in critics.items()}
+    error = losses["l2"].sqrt()  # |eps_theta - eps|: eq. 10's term is its square
+    assert (error < 1).any() and (error > 2).any()  # both regimes are exercised
+    torch.testing.assert_close(losses["smooth_l1"], torch.where(error < 1, error.square(), 2 * error - 1))
+    with pytest.raises(ValueError, match="'huber'.*l2.*smooth_l1"):
+        DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), noise_loss="huber")

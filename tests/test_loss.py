@@ -10,7 +10,7 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
 from torchrl_vdrl import loss as loss_module
-from torchrl_vdrl.ensemble import ensemble_sample
+from torchrl_vdrl.ensemble import ensemble_location, ensemble_sample
 
 from .conftest import ACT_DIM, OBS_DIM, make_batch, make_critic, make_deterministic_actor, make_tanh_actor
 
@@ -228,9 +228,9 @@ def test_value_estimates_reach_the_true_return():
     for _ in range(700):
         data = make_batch(64)
         data["next", "reward"].fill_(100.0)
-        out = loss(data)
+        loss_qvalue, _ = loss.value_loss(data)  # the critics' half of forward(): the actor's chain is not needed
         optimizer.zero_grad()
-        out["loss_qvalue"].backward()
+        loss_qvalue.backward()
         optimizer.step()
         updater.step()
     q = loss.q_estimate(torch.randn(256, OBS_DIM), torch.rand(256, ACT_DIM) * 2 - 1)
@@ -554,6 +554,32 @@ def test_actor_loss_on_the_target_critics_reaches_the_actor_only():
     assert all(p.grad is None for p in loss.value_network_params.values(True, True))
     with pytest.raises(ValueError, match="'critics'.*online.*target"):
         VDRLLoss(make_tanh_actor(), make_critic(), actor_critics="critics")
+
+
+def test_actor_value_location_maximises_the_critics_locations_and_reaches_the_actor_only():
+    loss = _perturbed_loss(actor_value="location", reduction="none")
+    data = make_batch(16)
+    action, log_prob = _next_actions(loss, data["observation"], loss.actor_network_params, seed=5)
+    locations = ensemble_location(loss.critic, loss.value_network_params, data["observation"], action).squeeze(-1)
+    assert not torch.allclose(locations[0], locations[1])  # the min over critics matters here
+    expected = -locations.min(0).values + loss.log_alpha.exp() * log_prob
+    torch.manual_seed(5)
+    actual, info = loss.actor_loss(data.clone())
+    torch.testing.assert_close(actual, expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(info["q_estimate"], locations.min(0).values, rtol=1e-4, atol=1e-4)
+    torch.manual_seed(5)
+    samples_loss = _perturbed_loss(reduction="none")
+    samples_loss.load_state_dict(loss.state_dict())
+    assert not torch.allclose(samples_loss.actor_loss(data.clone())[0], actual, atol=1e-3)  # eq. 13's samples differ
+    actual.sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.actor_network_params.values(True, True)
+               if p.requires_grad)
+    assert all(p.grad is None for p in loss.value_network_params.values(True, True))
+    with pytest.raises(ValueError, match="'mean'.*samples.*location"):
+        VDRLLoss(make_tanh_actor(), make_critic(), actor_value="mean")
+    with pytest.raises(ValueError, match="location head"):
+        VDRLLoss(make_tanh_actor(), DiffusionCritic(DenoisingMLP(3, 2, num_cells=(16,), location_head=False),
+                                                    NoiseSchedule(5)), actor_value="location")
 
 
 def test_temperature_moves_toward_the_target_entropy():

@@ -9,13 +9,15 @@ from __future__ import annotations
 from numbers import Number
 from typing import Any
 
+from .critic import NOISE_LOSSES
 from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
-from .loss import ACTOR_CRITICS
+from .loss import ACTOR_CRITICS, ACTOR_VALUES
 from .schedule import REVERSE_VARIANCES, SCHEDULE_KINDS
 from .target import LOCATION_TARGETS, SELECTION_RULES, TARGET_POLICIES
 
 ALGORITHMS = ("vdrl", "sac", "td3", "tqc")
+SAC_LOSS_FUNCTIONS = ("smooth_l1", "l2", "l1")  # TorchRL's distance_loss for the SAC critics
 
 
 class ConfigError(ValueError):
@@ -95,6 +97,8 @@ def validate_config(cfg: Any) -> None:
                 "diffusion.location_target=expected needs diffusion.location_regression > 0 (the location regression "
                 "is what fits it); set a weight or leave it sampled."
             )
+    if "noise_loss" in cfg.diffusion:
+        _check(cfg, "diffusion.noise_loss", lambda v: v in NOISE_LOSSES, f"one of {NOISE_LOSSES}")
     _check(cfg, "diffusion.normalizer_momentum", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
     _check(cfg, "diffusion.time_embed_dim", lambda v: _integer(v) and v >= 2 and v % 2 == 0, "an even integer >= 2")
     _check(cfg, "algo.num_value_nets", lambda v: _integer(v) and v >= 1, "an integer >= 1")
@@ -107,6 +111,10 @@ def validate_config(cfg: Any) -> None:
             _check(cfg, "algo.target_policy", lambda v: v in TARGET_POLICIES, f"one of {TARGET_POLICIES}")
         if "actor_critics" in cfg.algo:
             _check(cfg, "algo.actor_critics", lambda v: v in ACTOR_CRITICS, f"one of {ACTOR_CRITICS}")
+        if "actor_value" in cfg.algo:
+            _check(cfg, "algo.actor_value", lambda v: v in ACTOR_VALUES, f"one of {ACTOR_VALUES}")
+            if cfg.algo.actor_value == "location" and not cfg.diffusion.location_head:
+                raise ConfigError("algo.actor_value=location needs diffusion.location_head=true (the location it maximises).")
         for key in ("policy_delay", "target_samples", "targets_per_transition"):
             if key in cfg.algo:  # absent from runs saved before the key existed: they resume with 1
                 _check(cfg, f"algo.{key}", lambda v: _integer(v) and v >= 1, "an integer >= 1")
@@ -116,6 +124,8 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, "algo.policy_delay", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     else:
         _check(cfg, "algo.alpha_init", lambda v: _number(v) and v > 0, "a number > 0")
+    if cfg.algo.name == "sac" and "loss_function" in cfg.algo:
+        _check(cfg, "algo.loss_function", lambda v: v in SAC_LOSS_FUNCTIONS, f"one of {SAC_LOSS_FUNCTIONS}")
     if cfg.algo.name == "tqc":
         _check(cfg, "algo.num_quantiles", lambda v: _integer(v) and v >= 1, "an integer >= 1")
         quantiles = cfg.algo.num_quantiles

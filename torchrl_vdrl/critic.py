@@ -37,6 +37,8 @@ from .denoiser import DenoisingMLP
 from .normalization import ReturnNormalizer
 from .schedule import NoiseSchedule
 
+NOISE_LOSSES = ("l2", "smooth_l1")  # eq. 10's squared error, or a Huber version of it (an ablation)
+
 
 class DiffusionCritic(TensorDictModuleBase):
     """A conditional DDPM over the scalar return Z(s, a).
@@ -65,6 +67,11 @@ class DiffusionCritic(TensorDictModuleBase):
             regression alone (a regression critic of the normalised target, as SAC's Q is) and the DDPM learns
             the target's distribution around it, the chain on u = y - m(s, a) as before. Needs
             ``location_regression > 0``. Paper-silent, ours (off by default).
+        noise_loss: the distance eq. 10 puts between eps and eps_theta: ``"l2"`` (eq. 10, DDPM's squared error) or
+            ``"smooth_l1"`` (ours, an ablation): twice the Huber loss at 1, the same squared error below 1 and linear
+            beyond, so that a target far outside the critic's distribution (whose noise error the low-noise steps
+            amplify by sqrt(alpha_bar_t / (1 - alpha_bar_t))) pulls with a bounded gradient, as the TD errors of
+            TorchRL's ``SACLoss`` critics do under its default ``loss_function="smooth_l1"``.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -89,8 +96,11 @@ class DiffusionCritic(TensorDictModuleBase):
         clip_denoised: float | None = 5.0,
         location_regression: float = 0.0,
         detach_location: bool = False,
+        noise_loss: str = "l2",
     ) -> None:
         super().__init__()
+        if noise_loss not in NOISE_LOSSES:
+            raise ValueError(f"Unknown noise_loss {noise_loss!r}; allowed are {NOISE_LOSSES}.")
         if len(in_keys) != 2:
             raise ValueError(f"in_keys must name the observation and the action, got {in_keys!r}.")
         if len(out_keys) != 1:
@@ -122,6 +132,7 @@ class DiffusionCritic(TensorDictModuleBase):
         self.clip_denoised = clip_denoised
         self.location_regression = float(location_regression)
         self.detach_location = bool(detach_location)
+        self.noise_loss = noise_loss
 
     @property
     def num_steps(self) -> int:
@@ -293,7 +304,10 @@ class DiffusionCritic(TensorDictModuleBase):
         only the variance output and the trunk the two outputs share. NPR-DPM (Bao et al., 2022) fits the same moment."""
         residual, variance_output = self.split_output(output)
         eps = self.noise_prediction(x_t, t, residual)
-        loss = (eps - noise).square().sum(-1)
+        if self.noise_loss == "smooth_l1":
+            loss = 2 * torch.nn.functional.smooth_l1_loss(eps, noise, reduction="none", beta=1.0).sum(-1)
+        else:
+            loss = (eps - noise).square().sum(-1)  # Eq. 10
         if variance_output is not None:
             x0_error = (chain_u - self.clip(self.schedule.predict_start(x_t, t, eps))).detach()
             log_variance = self.schedule.x0_log_variance(variance_output, t)

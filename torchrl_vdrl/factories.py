@@ -176,6 +176,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
         clip_denoised=diffusion.clip_denoised,
         location_regression=diffusion.location_regression,
         detach_location=diffusion.detach_location,
+        noise_loss=diffusion.get("noise_loss", "l2"),  # absent from runs saved before the key existed
     )
     return critic.to(device)
 
@@ -186,6 +187,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
     if algo.name in ("sac", "td3", "tqc"):
         if algo.name == "sac":
             loss = SACLoss(actor, critic, num_qvalue_nets=algo.num_value_nets, alpha_init=algo.alpha_init,
+                           loss_function=algo.get("loss_function", "smooth_l1"),  # absent from runs saved before the key
                            action_spec=actor.spec["action"])
         elif algo.name == "tqc":
             loss = TQCLoss(actor, critic, num_qvalue_nets=algo.num_value_nets, alpha_init=algo.alpha_init,
@@ -207,6 +209,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         targets_per_transition=algo.get("targets_per_transition", 1),
         target_policy=algo.get("target_policy", "target"),
         actor_critics=algo.get("actor_critics", "online"),
+        actor_value=algo.get("actor_value", "samples"),  # absent from runs saved before the key existed
         location_target=cfg.diffusion.get("location_target", "sampled"),  # absent from runs saved before the key
         entropy=algo.entropy,
         alpha_init=algo.alpha_init,

@@ -18,12 +18,13 @@ from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
 from ._checks import check_count
 from .critic import DiffusionCritic
-from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_sample
+from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_location, ensemble_sample
 from .policy import check_entropy_actor, sample_action
 from .target import LOCATION_TARGETS, TARGET_POLICIES, SampleSelectionTarget
 
 REDUCTIONS = ("mean", "sum", "none")
 ACTOR_CRITICS = ("online", "target")  # whose return samples eq. 13 differentiates: the critics, or their Polyak targets
+ACTOR_VALUES = ("samples", "location")  # what eq. 13 maximises: the chain's return samples, or the critics' locations
 
 
 def _reset_parameters(module: nn.Module) -> None:
@@ -117,6 +118,10 @@ class VDRLLoss(LossModule):
             do) or ``"target"`` (an ablation: their Polyak-averaged copies, de-normalised with the target statistics;
             eq. 13 as printed writes the expectation under Z_theta-bar_i, with eq. 12's variable Z(s', a'), so the bar
             may be carried over from eq. 12). Either way no gradient reaches a critic.
+        actor_value: what the actor maximises: ``"samples"`` (eq. 13: return samples drawn through the whole reverse
+            chain) or ``"location"`` (ours, a diagnostic ablation after DSAC-T, whose actor maximises its critic's
+            mean): min over critics of their locations m_i(s, a), no chain run, so the action gradient is the
+            location's slope alone, not the chain's. It needs a denoiser with a location head, else ``ValueError``.
         entropy: whether to add SAC's entropy term with automatic temperature (see above); needs an actor
             with a distribution (``get_dist``), else ``ValueError``.
         alpha_init: initial temperature.
@@ -203,6 +208,7 @@ class VDRLLoss(LossModule):
         target_policy: str = "target",
         location_target: str = "sampled",
         actor_critics: str = "online",
+        actor_value: str = "samples",
         entropy: bool = True,
         alpha_init: float = 1.0,
         target_entropy: float | str = "auto",
@@ -224,8 +230,12 @@ class VDRLLoss(LossModule):
             raise ValueError(f"alpha_init must be > 0, got {alpha_init!r}.")
         if gamma is not None and not 0 < gamma <= 1:
             raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}.")
+        if actor_value not in ACTOR_VALUES:
+            raise ValueError(f"Unknown actor_value {actor_value!r}; allowed are {ACTOR_VALUES}.")
         check_coupling(coupling)
         critics = self._ensemble_members(value_network, num_value_nets)
+        if actor_value == "location" and getattr(critics[0].denoiser, "location_net", None) is None:
+            raise ValueError("actor_value='location' needs a denoiser with a location head (location_head=True).")
         if location_target not in LOCATION_TARGETS:
             raise ValueError(f"Unknown location_target {location_target!r}; allowed are {LOCATION_TARGETS}.")
         if location_target == "expected" and not critics[0].location_regression:
@@ -240,6 +250,7 @@ class VDRLLoss(LossModule):
         self.targets_per_transition = targets_per_transition
         self.target_policy = target_policy
         self.actor_critics = actor_critics
+        self.actor_value = actor_value
         self.reduction = reduction
         self.check_finite = check_finite
         self._gamma = gamma
@@ -526,11 +537,15 @@ class VDRLLoss(LossModule):
         observation = tensordict.get(self.critic.in_keys[0])
         target = self.actor_critics == "target"
         params = self.target_value_network_params if target else self.value_network_params
-        samples = ensemble_sample(
-            self.critic, params.detach(), observation, action, self.num_samples, target=target, coupling=self.coupling,
-            randomness=self.vmap_randomness,
-        )
-        q_estimate = samples.mean(1).min(0).values.squeeze(-1)  # Eq. 13: min over critics of the MC mean
+        if self.actor_value == "location":
+            values = ensemble_location(self.critic, params.detach(), observation, action, target=target,
+                                       randomness=self.vmap_randomness)
+        else:
+            values = ensemble_sample(
+                self.critic, params.detach(), observation, action, self.num_samples, target=target,
+                coupling=self.coupling, randomness=self.vmap_randomness,
+            ).mean(1)
+        q_estimate = values.min(0).values.squeeze(-1)  # Eq. 13: min over critics of the MC mean
         loss = -q_estimate
         info = {"q_estimate": q_estimate.detach()}
         if self.entropy:

@@ -3,3 +3,4 @@
 name: sac
 num_value_nets: 2      # twin Q networks
 alpha_init: 1.0        # TorchRL's default
+loss_function: smooth_l1  # TorchRL's SACLoss default, a Huber loss on raw returns; l2: the MSE of Haarnoja et al. (2018)

@@ -6,6 +6,7 @@ coupling: shared       # ours: the critics' samples share their chain noise (ind
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
 target_samples: 1      # paper: one sample per target critic in eq. 11 (K > 1: their mean, an ablation)
 targets_per_transition: 1  # paper: one eq. 11 target per transition (M > 1: M targets, each its own eq. 10 term)
+actor_value: samples   # paper: eq. 13 maximises the chain's return samples (location: the critics' m(s, a), an ablation)
 actor_critics: online  # ours (SAC, DSAC-T): eq. 13 differentiates the critics (target: their Polyak copies, as eq. 13 prints)
 target_policy: target  # paper (Algorithm 1): a' in eq. 11 from the Polyak target policy (online: the current one)
 entropy: true          # ours (DSAC-T): SAC entropy term, automatic temperature, target entropy -|A|
