@@ -44,6 +44,7 @@ diffusion:
   location_regression: 0.0     # ours: weight of (y - m(s, a))^2 added to eq. 10 (0: eq. 10 alone)
   detach_location: false       # ours: m(s, a) learns from the location regression alone, not from eq. 10
   noise_loss: l2               # paper: eq. 10's squared noise error (smooth_l1: its Huber version, an ablation)
+  location_loss: l2            # ours: the location regression's squared error (smooth_l1: SAC's Huber, raw units)
   location_target: sampled     # ours: the location regression fits eq. 11's sample (or expected: DSAC-T's mean target)
   clip_denoised: 5.0           # ours: clamp of the predicted x_0, in target standard deviations
   normalize_returns: true      # ours: diffuse (Z - running mean) / running std of the targets

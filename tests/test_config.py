@@ -52,6 +52,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.location_target=mean", "diffusion.location_target"),
         ("diffusion.reverse_variance=tilde", "diffusion.reverse_variance"),
         ("diffusion.noise_loss=huber", "diffusion.noise_loss"),
+        ("diffusion.location_loss=huber", "diffusion.location_loss"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         ("algo.policy_delay=0", "algo.policy_delay"),
@@ -101,6 +102,12 @@ def test_actor_on_the_location_without_a_location_head_is_refused():
     with pytest.raises(ConfigError, match="actor_value=location needs diffusion.location_head=true"):
         validate_config(config("algo.actor_value=location", "diffusion.location_head=false"))
     validate_config(config("algo.actor_value=location"))  # accepted
+
+
+def test_huber_location_loss_without_a_location_regression_is_refused():
+    with pytest.raises(ConfigError, match="location_loss=smooth_l1 needs diffusion.location_regression > 0"):
+        validate_config(config("diffusion.location_loss=smooth_l1"))
+    validate_config(config("diffusion.location_loss=smooth_l1", "diffusion.location_regression=0.1"))  # accepted
 
 
 def test_location_regression_without_a_location_head_is_refused():

@@ -425,3 +425,21 @@ def test_smooth_l1_noise_loss_is_eq_10_below_one_and_linear_beyond():
     torch.testing.assert_close(losses["smooth_l1"], torch.where(error < 1, error.square(), 2 * error - 1))
     with pytest.raises(ValueError, match="'huber'.*l2.*smooth_l1"):
         DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), noise_loss="huber")
+
+
+def test_smooth_l1_location_loss_is_sacs_huber_in_raw_return_units():
+    critics = {kind: DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(10), location_regression=0.5,
+                                     location_loss=kind) for kind in ("l2", "smooth_l1")}
+    for critic in critics.values():
+        critic.normalizer.update_(torch.tensor([[30.0], [70.0]]))  # scale 20: one return unit is 0.05 normalised
+    error = torch.tensor([[0.01], [0.04], [0.5], [-2.0]])  # raw 0.2, 0.8, 10, -40
+    denoising = torch.zeros(4)
+    l2, huber = (critics[kind].loss_terms(denoising, error) for kind in ("l2", "smooth_l1"))
+    torch.testing.assert_close(l2, 0.5 * error.squeeze(-1).square())
+    raw = 20 * error.squeeze(-1).abs()
+    torch.testing.assert_close(huber, 0.5 * torch.where(raw < 1, raw.square(), 2 * raw - 1) / 400)
+    torch.testing.assert_close(huber[:2], l2[:2])  # below one return unit: the squared error
+    with pytest.raises(ValueError, match="location_loss='smooth_l1' needs location_regression > 0"):
+        DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), location_loss="smooth_l1")
+    with pytest.raises(ValueError, match="'huber'.*l2.*smooth_l1"):
+        DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), location_regression=0.5, location_loss="huber")

@@ -9,7 +9,7 @@ from __future__ import annotations
 from numbers import Number
 from typing import Any
 
-from .critic import NOISE_LOSSES
+from .critic import LOCATION_LOSSES, NOISE_LOSSES
 from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
 from .loss import ACTOR_CRITICS, ACTOR_VALUES
@@ -99,6 +99,13 @@ def validate_config(cfg: Any) -> None:
             )
     if "noise_loss" in cfg.diffusion:
         _check(cfg, "diffusion.noise_loss", lambda v: v in NOISE_LOSSES, f"one of {NOISE_LOSSES}")
+    if "location_loss" in cfg.diffusion:
+        _check(cfg, "diffusion.location_loss", lambda v: v in LOCATION_LOSSES, f"one of {LOCATION_LOSSES}")
+        if cfg.diffusion.location_loss != "l2" and not cfg.diffusion.location_regression:
+            raise ConfigError(
+                f"diffusion.location_loss={cfg.diffusion.location_loss} needs diffusion.location_regression > 0 (the "
+                "regression it applies to); set a weight or leave it l2."
+            )
     _check(cfg, "diffusion.normalizer_momentum", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]")
     _check(cfg, "diffusion.time_embed_dim", lambda v: _integer(v) and v >= 2 and v % 2 == 0, "an even integer >= 2")
     _check(cfg, "algo.num_value_nets", lambda v: _integer(v) and v >= 1, "an integer >= 1")

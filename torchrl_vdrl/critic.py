@@ -38,6 +38,7 @@ from .normalization import ReturnNormalizer
 from .schedule import NoiseSchedule
 
 NOISE_LOSSES = ("l2", "smooth_l1")  # eq. 10's squared error, or a Huber version of it (an ablation)
+LOCATION_LOSSES = ("l2", "smooth_l1")  # the location regression's squared error, or SAC's Huber in raw return units
 
 
 class DiffusionCritic(TensorDictModuleBase):
@@ -72,6 +73,10 @@ class DiffusionCritic(TensorDictModuleBase):
             beyond, so that a target far outside the critic's distribution (whose noise error the low-noise steps
             amplify by sqrt(alpha_bar_t / (1 - alpha_bar_t))) pulls with a bounded gradient, as the TD errors of
             TorchRL's ``SACLoss`` critics do under its default ``loss_function="smooth_l1"``.
+        location_loss: the location regression's distance: ``"l2"`` (the squared error) or ``"smooth_l1"`` (ours):
+            TorchRL's ``SACLoss`` default, a Huber loss at 1 *raw* return unit, taken on the de-normalised error
+            and divided by scale^2, so that it is the squared error below one return unit and linear beyond: the
+            few large TD errors near a termination pull with a bounded gradient. Needs ``location_regression > 0``.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -97,10 +102,15 @@ class DiffusionCritic(TensorDictModuleBase):
         location_regression: float = 0.0,
         detach_location: bool = False,
         noise_loss: str = "l2",
+        location_loss: str = "l2",
     ) -> None:
         super().__init__()
         if noise_loss not in NOISE_LOSSES:
             raise ValueError(f"Unknown noise_loss {noise_loss!r}; allowed are {NOISE_LOSSES}.")
+        if location_loss not in LOCATION_LOSSES:
+            raise ValueError(f"Unknown location_loss {location_loss!r}; allowed are {LOCATION_LOSSES}.")
+        if location_loss != "l2" and not location_regression:
+            raise ValueError(f"location_loss={location_loss!r} needs location_regression > 0: there is no regression to apply it to.")
         if len(in_keys) != 2:
             raise ValueError(f"in_keys must name the observation and the action, got {in_keys!r}.")
         if len(out_keys) != 1:
@@ -133,6 +143,7 @@ class DiffusionCritic(TensorDictModuleBase):
         self.location_regression = float(location_regression)
         self.detach_location = bool(detach_location)
         self.noise_loss = noise_loss
+        self.location_loss = location_loss
 
     @property
     def num_steps(self) -> int:
@@ -331,6 +342,11 @@ class DiffusionCritic(TensorDictModuleBase):
         normalised location target minus m(s, a), see :meth:`centre`)."""
         if not self.location_regression:
             return denoising
+        if self.location_loss == "smooth_l1":
+            # SAC's Huber at 1 return unit on the de-normalised error, back in normalised units (/ scale^2).
+            scale = self.normalizer.scale.detach()
+            raw = torch.nn.functional.smooth_l1_loss(error * scale, torch.zeros_like(error), reduction="none", beta=1.0)
+            return denoising + self.location_regression * (2 * raw / scale.square()).sum(-1)
         return denoising + self.location_regression * error.square().sum(-1)
 
     def noise_prediction(self, x_t: torch.Tensor, t: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:

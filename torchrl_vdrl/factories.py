@@ -177,6 +177,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
         location_regression=diffusion.location_regression,
         detach_location=diffusion.detach_location,
         noise_loss=diffusion.get("noise_loss", "l2"),  # absent from runs saved before the key existed
+        location_loss=diffusion.get("location_loss", "l2"),
     )
     return critic.to(device)
 
