@@ -62,6 +62,9 @@ VARIANTS = {
     "independent": {"loss": {"coupling": "independent"}},  # separate chain noise per critic
     "previous": {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}},  # before issue #10
     "anchored": {"critic": {"location_regression": 1.0}},  # eq. 10 plus the location's squared error
+    "anchored_w01": {"critic": {"location_regression": 0.1}},  # the same at w = 0.1 (the InvertedPendulum runs' weight)
+    # and each critic's eq. 11 target clipped to +-1 raw return unit around its location (DSAC-T's bounded TD error)
+    "clipped": {"critic": {"location_regression": 0.1}, "loss": {"target_clip": 1.0}},
     "targets8": {"loss": {"targets_per_transition": 8}},  # 8 eq. 11 targets per transition, each an eq. 10 term
     "target_samples8": {"loss": {"target_samples": 8}},  # each target critic's draw the mean of 8 (leaves eq. 11)
     "location_init": {"denoiser": {"location_init": "default"}},  # m(s, a)'s output layer at PyTorch's init, not zero

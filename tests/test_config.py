@@ -61,6 +61,8 @@ def test_default_config_is_valid_and_fast_to_check():
         ("algo.target_policy=behaviour", "algo.target_policy"),
         ("algo.actor_critics=critics", "algo.actor_critics"),
         ("algo.actor_value=mean", "algo.actor_value"),
+        ("algo.target_clip=0", "algo.target_clip"),
+        ("algo.target_clip=-1.0", "algo.target_clip"),
         pytest.param("device=cuda", "device", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")),
         ("device=tpu", "device"),
         ("network.critic_activation=swish2", "network.critic_activation"),
@@ -102,6 +104,26 @@ def test_actor_on_the_location_without_a_location_head_is_refused():
     with pytest.raises(ConfigError, match="actor_value=location needs diffusion.location_head=true"):
         validate_config(config("algo.actor_value=location", "diffusion.location_head=false"))
     validate_config(config("algo.actor_value=location"))  # accepted
+
+
+def _built_loss(*overrides: str):
+    """The loss the recipe's factories build from a validated config."""
+    from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss
+
+    cfg = config(*overrides)
+    validate_config(cfg)
+    env = make_env(cfg, 0)
+    try:
+        loss, _ = make_loss(cfg, make_actor(cfg, env, torch.device("cpu")), make_critic(cfg, env, torch.device("cpu")))
+    finally:
+        env.close()
+    return loss
+
+
+def test_target_clip_needs_a_location_regression_and_reaches_the_loss():
+    with pytest.raises(ConfigError, match="target_clip needs diffusion.location_regression > 0"):
+        validate_config(config("algo.target_clip=1.0"))
+    assert _built_loss("env=InvertedPendulum", "algo.target_clip=2", "diffusion.location_regression=0.1").target_clip == 2.0
 
 
 def test_huber_location_loss_without_a_location_regression_is_refused():
@@ -171,15 +193,6 @@ def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
 
 @pytest.mark.parametrize("loss_function", ["smooth_l1", "l2"])
 def test_sac_critic_loss_function_reaches_torchrls_sacloss(loss_function):
-    from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss
-
-    cfg = config("algo=sac", "env=InvertedPendulum", f"algo.loss_function={loss_function}")
-    validate_config(cfg)
-    env = make_env(cfg, 0)
-    try:
-        loss, _ = make_loss(cfg, make_actor(cfg, env, torch.device("cpu")), make_critic(cfg, env, torch.device("cpu")))
-    finally:
-        env.close()
-    assert loss.loss_function == loss_function
+    assert _built_loss("algo=sac", "env=InvertedPendulum", f"algo.loss_function={loss_function}").loss_function == loss_function
     with pytest.raises(ConfigError, match="config key algo.loss_function='huber'.*must be one of"):
         validate_config(config("algo=sac", "algo.loss_function=huber"))

@@ -434,6 +434,86 @@ def test_expected_location_target_needs_a_location_regression():
         VDRLLoss(make_tanh_actor(), _regressed_critic(), location_target="mean")
 
 
+@pytest.mark.parametrize("selection", ["min", "independent"])
+def test_target_clip_fits_each_critic_the_target_within_b_of_its_own_location(monkeypatch, selection):
+    # DSAC-T's bounded TD error with a fixed b: critic i's eq. 10 and location regression fit m_i + clamp(y - m_i, -b, b),
+    # m_i its online location in raw returns; the reported target stays eq. 11's.
+    loss = _perturbed_loss(_regressed_critic(detach=False), selection=selection, target_clip=1.0).eval()  # statistics fixed
+    data = _batch_with_terminals()
+    target = _expected_targets(loss, data, seed=6).detach()  # [N, 16, 1]
+    target = target.min(0).values if selection == "min" else target
+    with torch.no_grad():
+        locations = torch.stack([loss.critic.normalizer.denormalize(loss.get_critic(i).denoiser.location(
+            data["observation"], data["action"])) for i in range(2)])
+    loss.target_clip = float((target - locations).abs().median())  # some elements clipped, some not
+    expected = locations + (target - locations).clamp(-loss.target_clip, loss.target_clip)
+    seen = {}
+    real = loss_module.ensemble_denoising_loss
+
+    def spy(critic, params, observation, action, fitted, per_member_targets=False, location_target=None, **kwargs):
+        seen.update(target=fitted.clone(), per_member=per_member_targets, location_target=location_target)
+        return real(critic, params, observation, action, fitted, per_member_targets=per_member_targets,
+                    location_target=location_target, **kwargs)
+
+    monkeypatch.setattr(loss_module, "ensemble_denoising_loss", spy)
+    torch.manual_seed(6)
+    _, info = loss.value_loss(data.clone())
+    assert seen["per_member"] is True and seen["location_target"] is None  # the regression fits the same clipped y
+    torch.testing.assert_close(seen["target"], expected, rtol=1e-4, atol=1e-4)
+    clipped = (target - locations).abs() > loss.target_clip
+    assert 0 < clipped.float().mean() < 1
+    reported = target if selection == "min" else target.mean(0)
+    torch.testing.assert_close(info["target_return"], reported.squeeze(-1), rtol=1e-4, atol=1e-4)
+
+
+def test_target_clip_bounds_the_expected_location_target_too(monkeypatch):
+    loss = _perturbed_loss(_regressed_critic(), location_target="expected", target_clip=0.5).eval()
+    data = _batch_with_terminals()
+    with torch.no_grad():
+        locations = torch.stack([loss.critic.normalizer.denormalize(loss.get_critic(i).denoiser.location(
+            data["observation"], data["action"])) for i in range(2)])
+    seen = _spy_location_target(monkeypatch)
+    loss.value_loss(data.clone())
+    distance = (seen["location_target"] - locations).abs()
+    assert distance.max() <= 0.5 + 1e-4 and (distance > 0.5 - 1e-4).any()  # within b, and clipped somewhere
+
+
+def test_target_clip_bounds_the_pull_of_a_distant_target():
+    # Beyond b, a target pulls the critics as one at b: the losses and gradients for y = m + 5 and y = m + 500 agree
+    # under the same draws; within b they differ.
+    critic = _regressed_critic(detach=False)
+
+    def gradients(offset, clip):
+        torch.manual_seed(0)
+        loss = VDRLLoss(make_tanh_actor(), critic, target_clip=clip, entropy=False)
+        loss.return_normalizer.update_(torch.randn(64, 1) * 3)
+        loss.eval()  # the normaliser's statistics stay those above, whatever the target
+        data = make_batch(16)
+        with torch.no_grad():
+            locations = loss.critic.normalizer.denormalize(loss.get_critic(0).denoiser.location(data["observation"],
+                                                                                                data["action"]))
+        loss.sample_selection.forward = lambda td, **kwargs: td.set(loss.tensor_keys.value_target, locations + offset)
+        value, _ = loss.value_loss(data)
+        value.backward()
+        return value.detach(), _grads(loss.value_network_params)
+
+    near, near_grads = gradients(5.0, 2.0)
+    far, far_grads = gradients(500.0, 2.0)
+    torch.testing.assert_close(near, far)
+    for key in near_grads:
+        torch.testing.assert_close(near_grads[key], far_grads[key])
+    unclipped, _ = gradients(5.0, 50.0)
+    assert not torch.allclose(unclipped, near, rtol=1e-3)
+
+
+@pytest.mark.parametrize("clip", [0.0, -1.0, float("inf"), "1"])
+def test_target_clip_needs_a_positive_bound_and_a_location_regression(clip):
+    with pytest.raises(ValueError, match=f"target_clip must be a finite number > 0.*got {clip!r}"):
+        VDRLLoss(make_tanh_actor(), _regressed_critic(), target_clip=clip)
+    with pytest.raises(ValueError, match="target_clip needs critics with location_regression > 0"):
+        VDRLLoss(make_tanh_actor(), make_critic(), target_clip=1.0)
+
+
 def test_n_step_data_is_discounted_by_gamma_to_the_n(tmp_path):
     """TorchRL's MultiStep writes ``steps_to_next_obs`` (n, or fewer before a terminal state) and sums the n
     rewards: eq. 11's bootstrap must then be discounted by gamma^n, as TorchRL's TD(0) does with the key."""

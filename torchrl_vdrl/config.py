@@ -9,7 +9,7 @@ from __future__ import annotations
 from numbers import Number
 from typing import Any
 
-from .critic import LOCATION_LOSSES, NOISE_LOSSES
+from .critic import LOSS_SHAPES
 from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
 from .loss import ACTOR_CRITICS, ACTOR_VALUES
@@ -98,9 +98,9 @@ def validate_config(cfg: Any) -> None:
                 "is what fits it); set a weight or leave it sampled."
             )
     if "noise_loss" in cfg.diffusion:
-        _check(cfg, "diffusion.noise_loss", lambda v: v in NOISE_LOSSES, f"one of {NOISE_LOSSES}")
+        _check(cfg, "diffusion.noise_loss", lambda v: v in LOSS_SHAPES, f"one of {LOSS_SHAPES}")
     if "location_loss" in cfg.diffusion:
-        _check(cfg, "diffusion.location_loss", lambda v: v in LOCATION_LOSSES, f"one of {LOCATION_LOSSES}")
+        _check(cfg, "diffusion.location_loss", lambda v: v in LOSS_SHAPES, f"one of {LOSS_SHAPES}")
         if cfg.diffusion.location_loss != "l2" and not cfg.diffusion.location_regression:
             raise ConfigError(
                 f"diffusion.location_loss={cfg.diffusion.location_loss} needs diffusion.location_regression > 0 (the "
@@ -122,6 +122,13 @@ def validate_config(cfg: Any) -> None:
             _check(cfg, "algo.actor_value", lambda v: v in ACTOR_VALUES, f"one of {ACTOR_VALUES}")
             if cfg.algo.actor_value == "location" and not cfg.diffusion.location_head:
                 raise ConfigError("algo.actor_value=location needs diffusion.location_head=true (the location it maximises).")
+        if cfg.algo.get("target_clip") is not None:
+            _check(cfg, "algo.target_clip", lambda v: _number(v) and 0 < v < float("inf"), "null or a finite number > 0")
+            if not cfg.diffusion.location_regression:
+                raise ConfigError(
+                    "algo.target_clip needs diffusion.location_regression > 0 (the target is clipped around the critics' "
+                    "locations, which the regression makes their mean estimates); set a weight or leave it null."
+                )
         for key in ("policy_delay", "target_samples", "targets_per_transition"):
             if key in cfg.algo:  # absent from runs saved before the key existed: they resume with 1
                 _check(cfg, f"algo.{key}", lambda v: _integer(v) and v >= 1, "an integer >= 1")

@@ -37,8 +37,15 @@ from .denoiser import DenoisingMLP
 from .normalization import ReturnNormalizer
 from .schedule import NoiseSchedule
 
-NOISE_LOSSES = ("l2", "smooth_l1")  # eq. 10's squared error, or a Huber version of it (an ablation)
-LOCATION_LOSSES = ("l2", "smooth_l1")  # the location regression's squared error, or SAC's Huber in raw return units
+# The shapes of eq. 10's and of the location regression's distance: the squared error, or twice TorchRL's Huber at 1
+# (SACLoss's default loss_function): the same below an error of 1, linear beyond.
+LOSS_SHAPES = ("l2", "smooth_l1")
+
+
+def _distance(error: torch.Tensor, shape: str) -> torch.Tensor:
+    if shape == "smooth_l1":
+        return 2 * torch.nn.functional.smooth_l1_loss(error, torch.zeros_like(error), reduction="none", beta=1.0)
+    return error.square()
 
 
 class DiffusionCritic(TensorDictModuleBase):
@@ -105,10 +112,9 @@ class DiffusionCritic(TensorDictModuleBase):
         location_loss: str = "l2",
     ) -> None:
         super().__init__()
-        if noise_loss not in NOISE_LOSSES:
-            raise ValueError(f"Unknown noise_loss {noise_loss!r}; allowed are {NOISE_LOSSES}.")
-        if location_loss not in LOCATION_LOSSES:
-            raise ValueError(f"Unknown location_loss {location_loss!r}; allowed are {LOCATION_LOSSES}.")
+        for name, value in (("noise_loss", noise_loss), ("location_loss", location_loss)):
+            if value not in LOSS_SHAPES:
+                raise ValueError(f"Unknown {name} {value!r}; allowed are {LOSS_SHAPES}.")
         if location_loss != "l2" and not location_regression:
             raise ValueError(f"location_loss={location_loss!r} needs location_regression > 0: there is no regression to apply it to.")
         if len(in_keys) != 2:
@@ -315,10 +321,7 @@ class DiffusionCritic(TensorDictModuleBase):
         only the variance output and the trunk the two outputs share. NPR-DPM (Bao et al., 2022) fits the same moment."""
         residual, variance_output = self.split_output(output)
         eps = self.noise_prediction(x_t, t, residual)
-        if self.noise_loss == "smooth_l1":
-            loss = 2 * torch.nn.functional.smooth_l1_loss(eps, noise, reduction="none", beta=1.0).sum(-1)
-        else:
-            loss = (eps - noise).square().sum(-1)  # Eq. 10
+        loss = _distance(eps - noise, self.noise_loss).sum(-1)  # Eq. 10 (with "l2")
         if variance_output is not None:
             x0_error = (chain_u - self.clip(self.schedule.predict_start(x_t, t, eps))).detach()
             log_variance = self.schedule.x0_log_variance(variance_output, t)
@@ -345,9 +348,10 @@ class DiffusionCritic(TensorDictModuleBase):
         if self.location_loss == "smooth_l1":
             # SAC's Huber at 1 return unit on the de-normalised error, back in normalised units (/ scale^2).
             scale = self.normalizer.scale.detach()
-            raw = torch.nn.functional.smooth_l1_loss(error * scale, torch.zeros_like(error), reduction="none", beta=1.0)
-            return denoising + self.location_regression * (2 * raw / scale.square()).sum(-1)
-        return denoising + self.location_regression * error.square().sum(-1)
+            distance = _distance(error * scale, "smooth_l1") / scale.square()
+        else:
+            distance = error.square()
+        return denoising + self.location_regression * distance.sum(-1)
 
     def noise_prediction(self, x_t: torch.Tensor, t: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         """eps_theta = sqrt(1 - alpha_bar_t) x_t + denoiser output.

@@ -122,6 +122,13 @@ class VDRLLoss(LossModule):
             chain) or ``"location"`` (ours, a diagnostic ablation after DSAC-T, whose actor maximises its critic's
             mean): min over critics of their locations m_i(s, a), no chain run, so the action gradient is the
             location's slope alone, not the chain's. It needs a denoiser with a location head, else ``ValueError``.
+        target_clip: b, in raw return units, or ``None`` (the paper: eq. 10 fits eq. 11's target as it is). With b, critic
+            i fits m_i(s, a) + clamp(y - m_i(s, a), -b, b), y clipped to within b of its own location (ours, after DSAC-T's
+            bounded TD error, whose bound is 3 running standard deviations of its critic; here a fixed b, for the
+            bound of TorchRL's ``SACLoss`` Huber loss at 1). For the mean a critic learns it is the Huber loss at b: a target
+            beyond b pulls as one at b. The distribution it learns is then that of the clipped target, no wider than
+            about b around m: a return law wider than b is not learned. It needs ``location_regression > 0`` (what makes
+            m the critic's mean estimate), else ``ValueError``; the reported ``target_return`` stays eq. 11's.
         entropy: whether to add SAC's entropy term with automatic temperature (see above); needs an actor
             with a distribution (``get_dist``), else ``ValueError``.
         alpha_init: initial temperature.
@@ -209,6 +216,7 @@ class VDRLLoss(LossModule):
         location_target: str = "sampled",
         actor_critics: str = "online",
         actor_value: str = "samples",
+        target_clip: float | None = None,
         entropy: bool = True,
         alpha_init: float = 1.0,
         target_entropy: float | str = "auto",
@@ -236,6 +244,15 @@ class VDRLLoss(LossModule):
         critics = self._ensemble_members(value_network, num_value_nets)
         if actor_value == "location" and getattr(critics[0].denoiser, "location_net", None) is None:
             raise ValueError("actor_value='location' needs a denoiser with a location head (location_head=True).")
+        if target_clip is not None:
+            if not (isinstance(target_clip, (int, float)) and target_clip > 0 and math.isfinite(target_clip)):
+                raise ValueError(f"target_clip must be a finite number > 0 (raw return units) or None, got {target_clip!r}.")
+            if not critics[0].location_regression:
+                raise ValueError(
+                    "target_clip needs critics with location_regression > 0: the target is clipped around the critics' "
+                    "locations m_i(s, a), which only the location regression makes their mean estimates."
+                )
+        self.target_clip = None if target_clip is None else float(target_clip)
         if location_target not in LOCATION_TARGETS:
             raise ValueError(f"Unknown location_target {location_target!r}; allowed are {LOCATION_TARGETS}.")
         if location_target == "expected" and not critics[0].location_regression:
@@ -487,8 +504,12 @@ class VDRLLoss(LossModule):
         # Each of the M targets is scored on the transition's own (s, a).
         scored_inputs = (observation, action) if draws == 1 else (observation.expand(draws, *observation.shape),
                                                                   action.expand(draws, *action.shape))
+        fitted, per_member = target, independent
+        if self.target_clip is not None:
+            fitted, location_target = self._clipped_targets(scored_inputs, target, location_target)
+            per_member = True
         loss = ensemble_denoising_loss(
-            self.critic, self.value_network_params, *scored_inputs, target, per_member_targets=independent,
+            self.critic, self.value_network_params, *scored_inputs, fitted, per_member_targets=per_member,
             location_target=location_target, randomness=self.vmap_randomness,
         ).sum(0)
         if draws > 1:
@@ -519,6 +540,20 @@ class VDRLLoss(LossModule):
         return value, scored
 
     @torch.no_grad()
+    def _clipped_targets(
+        self, scored_inputs: tuple[torch.Tensor, torch.Tensor], target: torch.Tensor, location_target: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The targets each critic fits with ``target_clip``: within b raw return units of its own location,
+        m_i + clamp(y - m_i, -b, b), shape ``[N, (M,) *batch, 1]`` (DSAC-T's bounded TD error, with a fixed b)."""
+        centre = ensemble_location(self.critic, self.value_network_params.detach(), *scored_inputs,
+                                   randomness=self.vmap_randomness)
+
+        def clipped(value: torch.Tensor | None) -> torch.Tensor | None:
+            return None if value is None else centre + (value - centre).clamp(-self.target_clip, self.target_clip)
+
+        return clipped(target), clipped(location_target)
+
+    @torch.no_grad()
     def _td_error(self, observation: torch.Tensor, action: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """|y - Z_i(s, a)| per sample, the largest over the critics (as ``SACLoss``), with one return draw per
         critic as its estimate of the mean: unbiased, its noise the critic's own spread. One extra chain per
@@ -545,7 +580,7 @@ class VDRLLoss(LossModule):
                 self.critic, params.detach(), observation, action, self.num_samples, target=target,
                 coupling=self.coupling, randomness=self.vmap_randomness,
             ).mean(1)
-        q_estimate = values.min(0).values.squeeze(-1)  # Eq. 13: min over critics of the MC mean
+        q_estimate = values.min(0).values.squeeze(-1)  # Eq. 13: min over critics (of the MC mean, or of the locations)
         loss = -q_estimate
         info = {"q_estimate": q_estimate.detach()}
         if self.entropy:
