@@ -506,7 +506,7 @@ def test_target_clip_bounds_the_pull_of_a_distant_target():
     assert not torch.allclose(unclipped, near, rtol=1e-3)
 
 
-@pytest.mark.parametrize("clip", [0.0, -1.0, float("inf"), "1"])
+@pytest.mark.parametrize("clip", [0.0, -1.0, float("inf"), "1", True])
 def test_target_clip_needs_a_positive_bound_and_a_location_regression(clip):
     with pytest.raises(ValueError, match=f"target_clip must be a finite number > 0.*got {clip!r}"):
         VDRLLoss(make_tanh_actor(), _regressed_critic(), target_clip=clip)

@@ -245,7 +245,8 @@ class VDRLLoss(LossModule):
         if actor_value == "location" and getattr(critics[0].denoiser, "location_net", None) is None:
             raise ValueError("actor_value='location' needs a denoiser with a location head (location_head=True).")
         if target_clip is not None:
-            if not (isinstance(target_clip, (int, float)) and target_clip > 0 and math.isfinite(target_clip)):
+            if isinstance(target_clip, bool) or not (isinstance(target_clip, (int, float)) and target_clip > 0
+                                                     and math.isfinite(target_clip)):
                 raise ValueError(f"target_clip must be a finite number > 0 (raw return units) or None, got {target_clip!r}.")
             if not critics[0].location_regression:
                 raise ValueError(
