@@ -50,6 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchrl_vdrl.checkpoint import checkpoint_dir, load_checkpoint  # noqa: E402
+from torchrl_vdrl.denoiser import has_location_head  # noqa: E402
 from torchrl_vdrl.ensemble import ensemble_location, ensemble_sample  # noqa: E402
 from torchrl_vdrl.factories import (  # noqa: E402
     make_actor,
@@ -202,7 +203,7 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
         with torch.no_grad():
             samples = ensemble_sample(loss.critic, loss.value_network_params, observations, actions, 16, coupling=loss.coupling)
         row["spread"] = samples.std(1).mean().item()
-        if getattr(loss.critic.denoiser, "location_net", None) is not None:
+        if has_location_head(loss.critic.denoiser):
             # The mean the samples centre on, against the same truth: does the location know Q better than the chain?
             with torch.no_grad():
                 location = ensemble_location(loss.critic, loss.value_network_params, observations, actions)

@@ -33,7 +33,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from ._checks import check_count
-from .denoiser import DenoisingMLP
+from .denoiser import DenoisingMLP, has_location_head
 from .normalization import ReturnNormalizer
 from .schedule import NoiseSchedule
 
@@ -125,7 +125,7 @@ class DiffusionCritic(TensorDictModuleBase):
             raise ValueError(f"clip_denoised must be > 0 or None, got {clip_denoised!r}.")
         if not location_regression >= 0:
             raise ValueError(f"location_regression must be >= 0, got {location_regression!r}.")
-        if location_regression and getattr(denoiser, "location_net", None) is None:
+        if location_regression and not has_location_head(denoiser):
             raise ValueError(
                 f"location_regression={location_regression!r} needs a denoiser with a location head "
                 "(DenoisingMLP(location_head=True)); use 0 without one."

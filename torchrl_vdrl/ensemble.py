@@ -32,7 +32,7 @@ from ._checks import check_count
 from .activations import activation_with_tangent
 from .chain_gradient import chain_by_hand
 from .critic import DiffusionCritic
-from .denoiser import DenoisingMLP
+from .denoiser import DenoisingMLP, has_location_head
 
 COUPLINGS = ("shared", "independent")
 
@@ -189,7 +189,7 @@ def ensemble_location(
     """Every member's location m(s, a) in raw returns, shape ``[N, *batch, 1]`` (``target=True``: de-normalised
     with the target statistics). No chain runs: it is the mean a member's samples centre on. ``ValueError`` for a
     denoiser without a location head."""
-    if getattr(critic.denoiser, "location_net", None) is None:
+    if not has_location_head(critic.denoiser):
         raise ValueError("ensemble_location needs a denoiser with a location head (DenoisingMLP(location_head=True)).")
     n = params.batch_size[0]
     batch = observation.shape[:-1]

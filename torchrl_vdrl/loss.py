@@ -18,6 +18,7 @@ from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
 from ._checks import check_count
 from .critic import DiffusionCritic
+from .denoiser import has_location_head
 from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_location, ensemble_sample
 from .policy import check_entropy_actor, sample_action
 from .target import LOCATION_TARGETS, TARGET_POLICIES, SampleSelectionTarget
@@ -242,7 +243,7 @@ class VDRLLoss(LossModule):
             raise ValueError(f"Unknown actor_value {actor_value!r}; allowed are {ACTOR_VALUES}.")
         check_coupling(coupling)
         critics = self._ensemble_members(value_network, num_value_nets)
-        if actor_value == "location" and getattr(critics[0].denoiser, "location_net", None) is None:
+        if actor_value == "location" and not has_location_head(critics[0].denoiser):
             raise ValueError("actor_value='location' needs a denoiser with a location head (location_head=True).")
         if target_clip is not None:
             if isinstance(target_clip, bool) or not (isinstance(target_clip, (int, float)) and target_clip > 0

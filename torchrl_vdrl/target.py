@@ -20,6 +20,7 @@ from torchrl.objectives.value import TD0Estimator, ValueEstimatorBase
 
 from ._checks import check_count
 from .critic import DiffusionCritic
+from .denoiser import has_location_head
 from .ensemble import check_coupling, ensemble_location, ensemble_sample
 from .policy import sample_action
 
@@ -89,7 +90,7 @@ class SampleSelectionTarget(TensorDictModuleBase):
         location_target_key: NestedKey | None = None,
     ) -> None:
         super().__init__()
-        if location_target_key is not None and getattr(value_network.denoiser, "location_net", None) is None:
+        if location_target_key is not None and not has_location_head(value_network.denoiser):
             raise ValueError("location_target_key needs a critic whose denoiser has a location head.")
         self.location_target_key = location_target_key
         self.target_statistics = target_statistics
