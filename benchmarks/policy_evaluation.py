@@ -65,6 +65,8 @@ VARIANTS = {
     "anchored_w01": {"critic": {"location_regression": 0.1}},  # the same at w = 0.1 (the InvertedPendulum runs' weight)
     # and each critic's eq. 11 target clipped to +-1 raw return unit around its location (DSAC-T's bounded TD error)
     "clipped": {"critic": {"location_regression": 0.1}, "loss": {"target_clip": 1.0}},
+    "clipped_w1": {"critic": {"location_regression": 1.0}, "loss": {"target_clip": 1.0}},  # the same at w = 1
+    "clipped_w1_b3": {"critic": {"location_regression": 1.0}, "loss": {"target_clip": 3.0}},  # and a bound of 3
     "targets8": {"loss": {"targets_per_transition": 8}},  # 8 eq. 11 targets per transition, each an eq. 10 term
     "target_samples8": {"loss": {"target_samples": 8}},  # each target critic's draw the mean of 8 (leaves eq. 11)
     "location_init": {"denoiser": {"location_init": "default"}},  # m(s, a)'s output layer at PyTorch's init, not zero
