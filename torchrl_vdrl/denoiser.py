@@ -44,10 +44,10 @@ class SinusoidalTimeEmbedding(nn.Module):
 LOCATION_INITS = ("zero", "default")
 
 
-
-def has_location_head(denoiser) -> bool:
+def has_location_head(denoiser: nn.Module) -> bool:
     """Whether ``denoiser`` centres its chain on a learned location m(s, a) (``DenoisingMLP(location_head=True)``)."""
     return getattr(denoiser, "location_net", None) is not None
+
 
 class DenoisingMLP(nn.Module):
     """eps_theta(x_t, t, s, a): predicts the noise that was added to a (normalised) return sample.
