@@ -53,8 +53,9 @@ def test_batched_sample_matches_vmap_in_values_and_gradients(num_samples, varian
 
 
 @pytest.mark.parametrize("per_member", [False, True])
-@pytest.mark.parametrize("location_target, variance", [(False, "posterior"), (True, "posterior"), (False, "learned")])
-def test_batched_denoising_loss_matches_vmap(per_member, location_target, variance):
+@pytest.mark.parametrize("location_target, variance, clip", [(False, "posterior", None), (True, "posterior", None),
+                                                             (False, "learned", None), (True, "posterior", 15.0)])
+def test_batched_denoising_loss_matches_vmap(per_member, location_target, variance, clip):
     critic, params = _members(variance=variance)
     obs, act = torch.randn(6, 3), torch.randn(6, 2)
     target = torch.randn(3, 6, 1) * 20 + 100 if per_member else torch.randn(6, 1) * 20 + 100
@@ -66,8 +67,12 @@ def test_batched_denoising_loss_matches_vmap(per_member, location_target, varian
     results = []
     for reference in (False, True):
         out = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
-                                      noise=noise, reference=reference, location_target=fitted)
+                                      noise=noise, reference=reference, location_target=fitted, target_clip=clip)
         results.append((out, torch.autograd.grad(out.sum(), _leaves(params))))
+    if clip is not None:  # the bound binds on some elements, so the clamp's (zero) gradient is compared too
+        unclipped = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
+                                            noise=noise, location_target=fitted)
+        assert not torch.allclose(unclipped, results[0][0])
     torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-5, atol=1e-5)
     for g_fast, g_ref in zip(results[0][1], results[1][1]):
         torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-5)

@@ -434,6 +434,23 @@ def test_expected_location_target_needs_a_location_regression():
         VDRLLoss(make_tanh_actor(), _regressed_critic(), location_target="mean")
 
 
+def _spy_centred_targets(monkeypatch, loss) -> dict:
+    """What eq. 10 and the location regression fit after the critic centres them (its ``centre``), in raw returns:
+    u + m and (location error) + m, one row per critic."""
+    seen = {}
+    real = loss.critic.centre
+
+    def spy(y, location, location_y=None, clip=None):
+        error, chain_u = real(y, location, location_y, clip)
+        m = location.detach()
+        seen.update(target=loss.critic.normalizer.denormalize((chain_u + m).detach()),
+                    location_target=loss.critic.normalizer.denormalize((error + m).detach()))
+        return error, chain_u
+
+    monkeypatch.setattr(loss.critic, "centre", spy)
+    return seen
+
+
 @pytest.mark.parametrize("selection", ["min", "independent"])
 def test_target_clip_fits_each_critic_the_target_within_b_of_its_own_location(monkeypatch, selection):
     # DSAC-T's bounded TD error with a fixed b: critic i's eq. 10 and location regression fit m_i + clamp(y - m_i, -b, b),
@@ -447,19 +464,11 @@ def test_target_clip_fits_each_critic_the_target_within_b_of_its_own_location(mo
             data["observation"], data["action"])) for i in range(2)])
     loss.target_clip = float((target - locations).abs().median())  # some elements clipped, some not
     expected = locations + (target - locations).clamp(-loss.target_clip, loss.target_clip)
-    seen = {}
-    real = loss_module.ensemble_denoising_loss
-
-    def spy(critic, params, observation, action, fitted, per_member_targets=False, location_target=None, **kwargs):
-        seen.update(target=fitted.clone(), per_member=per_member_targets, location_target=location_target)
-        return real(critic, params, observation, action, fitted, per_member_targets=per_member_targets,
-                    location_target=location_target, **kwargs)
-
-    monkeypatch.setattr(loss_module, "ensemble_denoising_loss", spy)
+    seen = _spy_centred_targets(monkeypatch, loss)
     torch.manual_seed(6)
     _, info = loss.value_loss(data.clone())
-    assert seen["per_member"] is True and seen["location_target"] is None  # the regression fits the same clipped y
-    torch.testing.assert_close(seen["target"], expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(seen["target"].reshape(expected.shape), expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(seen["location_target"], seen["target"])  # the regression fits the same clipped y
     clipped = (target - locations).abs() > loss.target_clip
     assert 0 < clipped.float().mean() < 1
     reported = target if selection == "min" else target.mean(0)
@@ -472,9 +481,9 @@ def test_target_clip_bounds_the_expected_location_target_too(monkeypatch):
     with torch.no_grad():
         locations = torch.stack([loss.critic.normalizer.denormalize(loss.get_critic(i).denoiser.location(
             data["observation"], data["action"])) for i in range(2)])
-    seen = _spy_location_target(monkeypatch)
+    seen = _spy_centred_targets(monkeypatch, loss)
     loss.value_loss(data.clone())
-    distance = (seen["location_target"] - locations).abs()
+    distance = (seen["location_target"].reshape(locations.shape) - locations).abs()
     assert distance.max() <= 0.5 + 1e-4 and (distance > 0.5 - 1e-4).any()  # within b, and clipped somewhere
 
 

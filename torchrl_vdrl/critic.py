@@ -273,13 +273,14 @@ class DiffusionCritic(TensorDictModuleBase):
         t: torch.Tensor | None = None,
         noise: torch.Tensor | None = None,
         location_target: torch.Tensor | None = None,
+        target_clip: float | None = None,
     ) -> torch.Tensor:
         """Eq. 10 per element, shape ``[*batch]``: || eps - eps_theta(sqrt(ab_t) y + sqrt(1 - ab_t) eps, t, s, a) ||^2
         with y the normalised ``target_return`` (shape ``[*batch, 1]``), t uniform over the T steps and
         eps standard normal (``t`` of shape ``[*batch]`` and ``noise`` like the target may be given). With a
         location head, eps_theta's input is centred: u_t = sqrt(ab_t) (y - m(s, a)) + sqrt(1 - ab_t) eps.
         ``location_target`` (raw returns, shaped like ``target_return``; ``None``: ``target_return``) is what the
-        location regression fits.
+        location regression fits; ``target_clip`` bounds both targets around m(s, a) (see :meth:`centre`).
 
         In training mode, and unless ``update_normalizer=False``, the targets first update the
         normalisation statistics (the way batch norm updates its running statistics).
@@ -293,7 +294,7 @@ class DiffusionCritic(TensorDictModuleBase):
             self.normalizer.update_(target_return)
         y = self.normalizer.normalize(target_return.detach())
         location_y = None if location_target is None else self.normalizer.normalize(location_target.detach())
-        error, chain_u = self.centre(y, self.denoiser.location(observation, action), location_y)
+        error, chain_u = self.centre(y, self.denoiser.location(observation, action), location_y, target_clip)
         if t is None:
             t = torch.randint(0, self.num_steps, y.shape[:-1], device=y.device)
         if noise is None:
@@ -329,13 +330,26 @@ class DiffusionCritic(TensorDictModuleBase):
         return self.loss_terms(loss, error)
 
     def centre(
-        self, y: torch.Tensor, location: torch.Tensor | None, location_y: torch.Tensor | None = None
+        self,
+        y: torch.Tensor,
+        location: torch.Tensor | None,
+        location_y: torch.Tensor | None = None,
+        clip: float | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The normalised target around the location, twice: the location regression's error ``location_y - m(s, a)``
         (``location_y`` defaults to ``y``), and the variable eq. 10 noises, ``u = y - m(s, a)`` (with
-        ``detach_location`` without a gradient to m)."""
+        ``detach_location`` without a gradient to m).
+
+        ``clip`` (b, in *raw* return units; ``VDRLLoss(target_clip=)``) first moves both targets to within b of the
+        location, m + clamp(y - m, -b, b) with m detached: DSAC-T's bounded TD error with a fixed bound. The clamp is
+        taken here, in the normalised space (b / scale), so that it costs no second pass of the location net."""
         if location is None:
             return y, y
+        if clip is not None:
+            bound = clip / self.normalizer.scale
+            anchor = location.detach()
+            y = anchor + (y - anchor).clamp(-bound, bound)
+            location_y = None if location_y is None else anchor + (location_y - anchor).clamp(-bound, bound)
         u = y - location  # the chain's variable is u = y - m(s, a)
         error = u if location_y is None else location_y - location
         return error, (y - location.detach() if self.detach_location else u)

@@ -214,6 +214,7 @@ def ensemble_denoising_loss(
     *,
     per_member_targets: bool = False,
     location_target: torch.Tensor | None = None,
+    target_clip: float | None = None,
     t: torch.Tensor | None = None,
     noise: torch.Tensor | None = None,
     reference: bool = False,
@@ -223,7 +224,8 @@ def ensemble_denoising_loss(
 
     ``target_return`` is ``[*batch, 1]`` (one target for all members) or, with
     ``per_member_targets=True``, ``[N, *batch, 1]``; ``location_target``, shaped alike, is what the location
-    regression fits instead of ``target_return`` (``None``: ``target_return``). ``t`` (``[N, *batch]``) and ``noise``
+    regression fits instead of ``target_return`` (``None``: ``target_return``); ``target_clip`` bounds both around each
+    member's own location (:meth:`DiffusionCritic.centre`). ``t`` (``[N, *batch]``) and ``noise``
     (``[N, *batch, 1]``) are drawn when ``None``. The normaliser is left untouched: update it once,
     outside, with :meth:`ReturnNormalizer.update_`. ``randomness``: as for :func:`ensemble_sample`.
     """
@@ -243,7 +245,7 @@ def ensemble_denoising_loss(
             with member_params.to_module(critic.denoiser, preserve_module_state=False):
                 return critic.denoising_loss(
                     observation, action, member_target, update_normalizer=False, t=member_t, noise=member_noise,
-                    location_target=member_location_target,
+                    location_target=member_location_target, target_clip=target_clip,
                 )
 
         in_dims = (0, 0, None if location_target is None else 0, 0, 0)
@@ -258,7 +260,7 @@ def ensemble_denoising_loss(
     if location_target is not None:
         location_y = critic.normalizer.normalize(location_target.detach()).reshape(n, 1, -1, 1)
     # u = y - m(s, a), see critic.py; the location regression fits location_y (y when None)
-    error, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action), location_y)
+    error, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action), location_y, target_clip)
     flat_t = t.reshape(n, 1, -1, 1)
     flat_noise = noise.reshape(n, 1, -1, 1)
     x_t = critic.schedule.q_sample(chain_u, flat_t, flat_noise)

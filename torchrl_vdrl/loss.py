@@ -506,13 +506,9 @@ class VDRLLoss(LossModule):
         # Each of the M targets is scored on the transition's own (s, a).
         scored_inputs = (observation, action) if draws == 1 else (observation.expand(draws, *observation.shape),
                                                                   action.expand(draws, *action.shape))
-        fitted, per_member = target, independent
-        if self.target_clip is not None:
-            fitted, location_target = self._clipped_targets(scored_inputs, target, location_target)
-            per_member = True
         loss = ensemble_denoising_loss(
-            self.critic, self.value_network_params, *scored_inputs, fitted, per_member_targets=per_member,
-            location_target=location_target, randomness=self.vmap_randomness,
+            self.critic, self.value_network_params, *scored_inputs, target, per_member_targets=independent,
+            location_target=location_target, target_clip=self.target_clip, randomness=self.vmap_randomness,
         ).sum(0)
         if draws > 1:
             # The M-sample estimate of eq. 10's expectation over the target, per transition.
@@ -540,20 +536,6 @@ class VDRLLoss(LossModule):
         if self.check_finite:
             self._check_finite(scored, what)
         return value, scored
-
-    @torch.no_grad()
-    def _clipped_targets(
-        self, scored_inputs: tuple[torch.Tensor, torch.Tensor], target: torch.Tensor, location_target: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The targets each critic fits with ``target_clip``: within b raw return units of its own location,
-        m_i + clamp(y - m_i, -b, b), shape ``[N, (M,) *batch, 1]`` (DSAC-T's bounded TD error, with a fixed b)."""
-        centre = ensemble_location(self.critic, self.value_network_params.detach(), *scored_inputs,
-                                   randomness=self.vmap_randomness)
-
-        def clipped(value: torch.Tensor | None) -> torch.Tensor | None:
-            return None if value is None else centre + (value - centre).clamp(-self.target_clip, self.target_clip)
-
-        return clipped(target), clipped(location_target)
 
     @torch.no_grad()
     def _td_error(self, observation: torch.Tensor, action: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
