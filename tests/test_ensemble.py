@@ -78,6 +78,15 @@ def test_batched_denoising_loss_matches_vmap(per_member, location_target, varian
         torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-5)
 
 
+def test_target_clip_without_a_location_head_is_refused():
+    bare = DiffusionCritic(DenoisingMLP(3, 2, (16, 16), location_head=False), NoiseSchedule(4))
+    obs, act, target = torch.randn(6, 3), torch.randn(6, 2), torch.randn(6, 1)
+    for reference in (False, True):
+        with pytest.raises(ValueError, match="target_clip=1.0 needs a denoiser with a location head"):
+            ensemble_denoising_loss(bare, TensorDict.from_modules(bare.denoiser, bare.denoiser), obs, act, target,
+                                    target_clip=1.0, reference=reference)
+
+
 def test_ensemble_location_is_every_members_denormalised_location():
     critic, params = _members()
     obs, act = torch.randn(5, 4, 3), torch.randn(5, 4, 2)

@@ -344,6 +344,9 @@ class DiffusionCritic(TensorDictModuleBase):
         location, m + clamp(y - m, -b, b) with m detached: DSAC-T's bounded TD error with a fixed bound. The clamp is
         taken here, in the normalised space (b / scale), so that it costs no second pass of the location net."""
         if location is None:
+            if clip is not None:
+                raise ValueError(f"target_clip={clip!r} needs a denoiser with a location head: the target is clipped "
+                                 "around m(s, a).")
             return y, y
         if clip is not None:
             bound = clip / self.normalizer.scale
