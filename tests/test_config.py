@@ -126,6 +126,15 @@ def test_target_clip_needs_a_location_regression_and_reaches_the_loss():
     assert _built_loss("env=InvertedPendulum", "algo.target_clip=2", "diffusion.location_regression=0.1").target_clip == 2.0
 
 
+def test_chain_centred_target_clip_needs_no_location_regression_but_a_clip():
+    with pytest.raises(ConfigError, match="target_clip_centre=chain needs algo.target_clip"):
+        validate_config(config("algo.target_clip_centre=chain"))
+    with pytest.raises(ConfigError, match="algo.target_clip_centre='median' is not allowed"):
+        validate_config(config("algo.target_clip=1.0", "algo.target_clip_centre=median"))
+    loss = _built_loss("env=InvertedPendulum", "algo.target_clip=1.0", "algo.target_clip_centre=chain")
+    assert (loss.target_clip, loss.target_clip_centre, loss.critic.location_regression) == (1.0, "chain", 0.0)
+
+
 def test_huber_location_loss_without_a_location_regression_is_refused():
     with pytest.raises(ConfigError, match="location_loss=smooth_l1 needs diffusion.location_regression > 0"):
         validate_config(config("diffusion.location_loss=smooth_l1"))

@@ -443,3 +443,29 @@ def test_smooth_l1_location_loss_is_sacs_huber_in_raw_return_units():
         DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), location_loss="smooth_l1")
     with pytest.raises(ValueError, match="'huber'.*l2.*smooth_l1"):
         DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), location_regression=0.5, location_loss="huber")
+
+
+def test_noiseless_chain_ends_at_the_mean_of_a_learned_symmetric_law():
+    # target_clip_centre="chain" centres the clip on the chain run from x_T = 0 without noise: for a symmetric law it
+    # is the critic's mean estimate, as close to f(s, a) as a 64-draw Monte-Carlo mean (0.08-0.10 measured, the MC
+    # mean 0.11-0.12) and far closer than one draw (0.65-0.67), which would carry the law's own spread into the clip.
+    torch.manual_seed(0)
+    critic = DiffusionCritic(DenoisingMLP(2, 1, (64, 64)), NoiseSchedule(10))
+    optimizer = torch.optim.Adam(critic.parameters(), 1e-3)
+
+    def f(s, a):
+        return 3 * s[:, :1] + s[:, 1:] ** 2 - a**2
+
+    for _ in range(600):
+        s, a = torch.rand(256, 2) * 2 - 1, torch.rand(256, 1) * 2 - 1
+        optimizer.zero_grad()
+        critic.denoising_loss(s, a, f(s, a) + torch.randn(256, 1)).mean().backward()
+        optimizer.step()
+    with torch.no_grad():
+        s, a = torch.rand(512, 2) * 2 - 1, torch.rand(512, 1) * 2 - 1
+        centre = critic.sample(s, a, noise=torch.zeros(critic.noise_draws, 1, 512, 1))[0]
+        draws = critic.sample(s, a, 64)
+    centre_error = (centre - f(s, a)).abs().mean()
+    assert centre_error < 0.15
+    assert centre_error < 0.25 * (draws[0] - f(s, a)).abs().mean()
+    assert centre_error < 1.2 * (draws.mean(0) - f(s, a)).abs().mean()

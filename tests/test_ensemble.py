@@ -53,9 +53,10 @@ def test_batched_sample_matches_vmap_in_values_and_gradients(num_samples, varian
 
 
 @pytest.mark.parametrize("per_member", [False, True])
-@pytest.mark.parametrize("location_target, variance, clip", [(False, "posterior", None), (True, "posterior", None),
-                                                             (False, "learned", None), (True, "posterior", 15.0)])
-def test_batched_denoising_loss_matches_vmap(per_member, location_target, variance, clip):
+@pytest.mark.parametrize("location_target, variance, clip, anchored", [
+    (False, "posterior", None, False), (True, "posterior", None, False), (False, "learned", None, False),
+    (True, "posterior", 15.0, False), (True, "posterior", 15.0, True), (False, "posterior", 15.0, True)])
+def test_batched_denoising_loss_matches_vmap(per_member, location_target, variance, clip, anchored):
     critic, params = _members(variance=variance)
     obs, act = torch.randn(6, 3), torch.randn(6, 2)
     target = torch.randn(3, 6, 1) * 20 + 100 if per_member else torch.randn(6, 1) * 20 + 100
@@ -64,15 +65,21 @@ def test_batched_denoising_loss_matches_vmap(per_member, location_target, varian
         critic.location_regression = 0.5
         fitted = target + torch.randn_like(target) * 5
     t, noise = torch.randint(0, 4, (3, 6)), torch.randn(3, 6, 1)
+    anchor = torch.randn(3, 6, 1) * 20 + 100 if anchored else None  # a clip centre per member (target_clip_centre)
     results = []
     for reference in (False, True):
         out = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
-                                      noise=noise, reference=reference, location_target=fitted, target_clip=clip)
+                                      noise=noise, reference=reference, location_target=fitted, target_clip=clip,
+                                      clip_anchor=anchor)
         results.append((out, torch.autograd.grad(out.sum(), _leaves(params))))
     if clip is not None:  # the bound binds on some elements, so the clamp's (zero) gradient is compared too
         unclipped = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
                                             noise=noise, location_target=fitted)
         assert not torch.allclose(unclipped, results[0][0])
+    if anchored:  # the anchor, not the location, centres the clip
+        located = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
+                                          noise=noise, location_target=fitted, target_clip=clip)
+        assert not torch.allclose(located, results[0][0])
     torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-5, atol=1e-5)
     for g_fast, g_ref in zip(results[0][1], results[1][1]):
         torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-5)
@@ -85,6 +92,15 @@ def test_target_clip_without_a_location_head_is_refused():
         with pytest.raises(ValueError, match="target_clip=1.0 needs a denoiser with a location head"):
             ensemble_denoising_loss(bare, TensorDict.from_modules(bare.denoiser, bare.denoiser), obs, act, target,
                                     target_clip=1.0, reference=reference)
+
+
+def test_clip_anchor_needs_a_target_clip_and_a_member_shape():
+    critic, params = _members()
+    obs, act, target = torch.randn(6, 3), torch.randn(6, 2), torch.randn(6, 1)
+    with pytest.raises(ValueError, match="clip anchor was given without target_clip"):
+        ensemble_denoising_loss(critic, params, obs, act, target, clip_anchor=torch.zeros(3, 6, 1))
+    with pytest.raises(ValueError, match=r"clip_anchor has shape \(6, 1\); expected \(3, 6, 1\)"):
+        ensemble_denoising_loss(critic, params, obs, act, target, target_clip=1.0, clip_anchor=torch.zeros(6, 1))
 
 
 def test_ensemble_location_is_every_members_denormalised_location():

@@ -440,9 +440,9 @@ def _spy_centred_targets(monkeypatch, loss) -> dict:
     seen = {}
     real = loss.critic.centre
 
-    def spy(y, location, location_y=None, clip=None):
-        error, chain_u = real(y, location, location_y, clip)
-        m = location.detach()
+    def spy(y, location, location_y=None, clip=None, anchor=None):
+        error, chain_u = real(y, location, location_y, clip, anchor)
+        m = 0.0 if location is None else location.detach()
         seen.update(target=loss.critic.normalizer.denormalize((chain_u + m).detach()),
                     location_target=loss.critic.normalizer.denormalize((error + m).detach()))
         return error, chain_u
@@ -456,31 +456,73 @@ def test_target_clip_fits_each_critic_the_target_within_b_of_its_own_location(mo
     # DSAC-T's bounded TD error with a fixed b: critic i's eq. 10 and location regression fit m_i + clamp(y - m_i, -b, b),
     # m_i its online location in raw returns; the reported target stays eq. 11's.
     loss = _perturbed_loss(_regressed_critic(detach=False), selection=selection, target_clip=1.0).eval()  # statistics fixed
+    seen = _assert_targets_clipped_around(monkeypatch, loss, selection, _locations)
+    torch.testing.assert_close(seen["location_target"], seen["target"])  # the regression fits the same clipped y
+
+
+def _locations(loss, data) -> torch.Tensor:
+    """Every online critic's location m_i(s, a) at the batch, raw returns [N, B, 1]."""
+    with torch.no_grad():
+        return torch.stack([loss.critic.normalizer.denormalize(loss.get_critic(i).denoiser.location(
+            data["observation"], data["action"])) for i in range(loss.num_value_nets)])
+
+
+def _assert_targets_clipped_around(monkeypatch, loss, selection, centres_of) -> dict:
+    """Eq. 10 fits c_i + clamp(y - c_i, -b, b) for each critic i, c = ``centres_of(loss, data)``, with b the median
+    distance (some elements clipped, some not); the reported target stays eq. 11's. Returns what the critic saw."""
     data = _batch_with_terminals()
     target = _expected_targets(loss, data, seed=6).detach()  # [N, 16, 1]
     target = target.min(0).values if selection == "min" else target
-    with torch.no_grad():
-        locations = torch.stack([loss.critic.normalizer.denormalize(loss.get_critic(i).denoiser.location(
-            data["observation"], data["action"])) for i in range(2)])
-    loss.target_clip = float((target - locations).abs().median())  # some elements clipped, some not
-    expected = locations + (target - locations).clamp(-loss.target_clip, loss.target_clip)
+    centres = centres_of(loss, data)
+    loss.target_clip = float((target - centres).abs().median())
+    expected = centres + (target - centres).clamp(-loss.target_clip, loss.target_clip)
     seen = _spy_centred_targets(monkeypatch, loss)
     torch.manual_seed(6)
     _, info = loss.value_loss(data.clone())
     torch.testing.assert_close(seen["target"].reshape(expected.shape), expected, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(seen["location_target"], seen["target"])  # the regression fits the same clipped y
-    clipped = (target - locations).abs() > loss.target_clip
+    clipped = (target - centres).abs() > loss.target_clip
     assert 0 < clipped.float().mean() < 1
     reported = target if selection == "min" else target.mean(0)
     torch.testing.assert_close(info["target_return"], reported.squeeze(-1), rtol=1e-4, atol=1e-4)
+    return seen
+
+
+def _noiseless_chains(loss, data) -> torch.Tensor:
+    """Every online critic's reverse chain at the batch's (s, a) from x_T = 0 with no noise, raw returns [N, B, 1],
+    through the single critic's own ``sample`` (not the ensemble path the loss takes)."""
+    observation, action = data["observation"], data["action"]
+    with torch.no_grad():
+        return torch.stack([
+            loss.get_critic(i).sample(observation, action, noise=torch.zeros(loss.critic.noise_draws, 1,
+                                                                             *observation.shape[:-1], 1))[0]
+            for i in range(loss.num_value_nets)
+        ])
+
+
+@pytest.mark.parametrize("location_head", [True, False])
+@pytest.mark.parametrize("selection", ["min", "independent"])
+def test_chain_centred_clip_bounds_each_critics_target_around_its_own_noiseless_chain(monkeypatch, selection,
+                                                                                      location_head):
+    # target_clip_centre="chain": critic i fits c_i + clamp(y - c_i, -b, b), c_i its noiseless chain at (s, a); no
+    # location regression is needed, nor a location head.
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (32, 32), location_head=location_head), NoiseSchedule(10))
+    loss = _perturbed_loss(critic, selection=selection, target_clip=1.0, target_clip_centre="chain").eval()
+    centres = _noiseless_chains(loss, _batch_with_terminals())
+    assert not torch.allclose(centres[0], centres[1])  # each critic its own centre
+    _assert_targets_clipped_around(monkeypatch, loss, selection, _noiseless_chains)
+
+
+def test_chain_centre_needs_a_clip_and_is_one_of_the_allowed():
+    with pytest.raises(ValueError, match="target_clip_centre='chain' needs target_clip"):
+        VDRLLoss(make_tanh_actor(), make_critic(), target_clip_centre="chain")
+    with pytest.raises(ValueError, match="Unknown target_clip_centre 'mean'"):
+        VDRLLoss(make_tanh_actor(), make_critic(), target_clip=1.0, target_clip_centre="mean")
 
 
 def test_target_clip_bounds_the_expected_location_target_too(monkeypatch):
     loss = _perturbed_loss(_regressed_critic(), location_target="expected", target_clip=0.5).eval()
     data = _batch_with_terminals()
-    with torch.no_grad():
-        locations = torch.stack([loss.critic.normalizer.denormalize(loss.get_critic(i).denoiser.location(
-            data["observation"], data["action"])) for i in range(2)])
+    locations = _locations(loss, data)
     seen = _spy_centred_targets(monkeypatch, loss)
     loss.value_loss(data.clone())
     distance = (seen["location_target"].reshape(locations.shape) - locations).abs()

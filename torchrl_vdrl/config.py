@@ -12,7 +12,7 @@ from typing import Any
 from .critic import LOSS_SHAPES
 from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
-from .loss import ACTOR_CRITICS, ACTOR_VALUES
+from .loss import ACTOR_CRITICS, ACTOR_VALUES, CLIP_CENTRES
 from .schedule import REVERSE_VARIANCES, SCHEDULE_KINDS
 from .target import LOCATION_TARGETS, SELECTION_RULES, TARGET_POLICIES
 
@@ -122,12 +122,19 @@ def validate_config(cfg: Any) -> None:
             _check(cfg, "algo.actor_value", lambda v: v in ACTOR_VALUES, f"one of {ACTOR_VALUES}")
             if cfg.algo.actor_value == "location" and not cfg.diffusion.location_head:
                 raise ConfigError("algo.actor_value=location needs diffusion.location_head=true (the location it maximises).")
+        centre = cfg.algo.get("target_clip_centre", "location")  # absent from runs saved before the key existed
+        if "target_clip_centre" in cfg.algo:
+            _check(cfg, "algo.target_clip_centre", lambda v: v in CLIP_CENTRES, f"one of {CLIP_CENTRES}")
+            if centre != "location" and cfg.algo.get("target_clip") is None:
+                raise ConfigError(f"algo.target_clip_centre={centre} needs algo.target_clip (the clip it centres); set "
+                                  "a bound or leave the centre at location.")
         if cfg.algo.get("target_clip") is not None:
             _check(cfg, "algo.target_clip", lambda v: _number(v) and 0 < v < float("inf"), "null or a finite number > 0")
-            if not cfg.diffusion.location_regression:
+            if centre == "location" and not cfg.diffusion.location_regression:
                 raise ConfigError(
                     "algo.target_clip needs diffusion.location_regression > 0 (the target is clipped around the critics' "
-                    "locations, which the regression makes their mean estimates); set a weight or leave it null."
+                    "locations, which the regression makes their mean estimates); set a weight, leave it null, or centre "
+                    "it on the critics' own chains (algo.target_clip_centre=chain)."
                 )
         for key in ("policy_delay", "target_samples", "targets_per_transition"):
             if key in cfg.algo:  # absent from runs saved before the key existed: they resume with 1

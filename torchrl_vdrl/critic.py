@@ -274,13 +274,15 @@ class DiffusionCritic(TensorDictModuleBase):
         noise: torch.Tensor | None = None,
         location_target: torch.Tensor | None = None,
         target_clip: float | None = None,
+        clip_anchor: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Eq. 10 per element, shape ``[*batch]``: || eps - eps_theta(sqrt(ab_t) y + sqrt(1 - ab_t) eps, t, s, a) ||^2
         with y the normalised ``target_return`` (shape ``[*batch, 1]``), t uniform over the T steps and
         eps standard normal (``t`` of shape ``[*batch]`` and ``noise`` like the target may be given). With a
         location head, eps_theta's input is centred: u_t = sqrt(ab_t) (y - m(s, a)) + sqrt(1 - ab_t) eps.
         ``location_target`` (raw returns, shaped like ``target_return``; ``None``: ``target_return``) is what the
-        location regression fits; ``target_clip`` bounds both targets around m(s, a) (see :meth:`centre`).
+        location regression fits; ``target_clip`` bounds both targets around m(s, a), or around ``clip_anchor`` (raw
+        returns, shaped like ``target_return``) when it is given (see :meth:`centre`).
 
         In training mode, and unless ``update_normalizer=False``, the targets first update the
         normalisation statistics (the way batch norm updates its running statistics).
@@ -294,7 +296,8 @@ class DiffusionCritic(TensorDictModuleBase):
             self.normalizer.update_(target_return)
         y = self.normalizer.normalize(target_return.detach())
         location_y = None if location_target is None else self.normalizer.normalize(location_target.detach())
-        error, chain_u = self.centre(y, self.denoiser.location(observation, action), location_y, target_clip)
+        anchor = None if clip_anchor is None else self.normalizer.normalize(clip_anchor.detach())
+        error, chain_u = self.centre(y, self.denoiser.location(observation, action), location_y, target_clip, anchor)
         if t is None:
             t = torch.randint(0, self.num_steps, y.shape[:-1], device=y.device)
         if noise is None:
@@ -335,6 +338,7 @@ class DiffusionCritic(TensorDictModuleBase):
         location: torch.Tensor | None,
         location_y: torch.Tensor | None = None,
         clip: float | None = None,
+        anchor: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The normalised target around the location, twice: the location regression's error ``location_y - m(s, a)``
         (``location_y`` defaults to ``y``), and the variable eq. 10 noises, ``u = y - m(s, a)`` (with
@@ -342,17 +346,21 @@ class DiffusionCritic(TensorDictModuleBase):
 
         ``clip`` (b, in *raw* return units; ``VDRLLoss(target_clip=)``) first moves both targets to within b of the
         location, m + clamp(y - m, -b, b) with m detached: DSAC-T's bounded TD error with a fixed bound. The clamp is
-        taken here, in the normalised space (b / scale), so that it costs no second pass of the location net."""
-        if location is None:
-            if clip is not None:
-                raise ValueError(f"target_clip={clip!r} needs a denoiser with a location head: the target is clipped "
-                                 "around m(s, a).")
-            return y, y
+        taken here, in the normalised space (b / scale), so that it costs no second pass of the location net.
+        ``anchor`` (normalised, broadcast against ``y``) replaces m as the clip's centre: ``VDRLLoss(target_clip_centre=
+        "chain")``'s estimate of the critic's own mean, which needs no location head."""
+        if anchor is not None and clip is None:
+            raise ValueError("a clip anchor was given without target_clip: there is no clip to centre.")
         if clip is not None:
+            if location is None and anchor is None:
+                raise ValueError(f"target_clip={clip!r} needs a denoiser with a location head or a clip anchor: the "
+                                 "target is clipped around m(s, a) or the anchor.")
             bound = clip / self.normalizer.scale
-            anchor = location.detach()
+            anchor = location.detach() if anchor is None else anchor
             y = anchor + (y - anchor).clamp(-bound, bound)
             location_y = None if location_y is None else anchor + (location_y - anchor).clamp(-bound, bound)
+        if location is None:
+            return y, y
         u = y - location  # the chain's variable is u = y - m(s, a)
         error = u if location_y is None else location_y - location
         return error, (y - location.detach() if self.detach_location else u)

@@ -215,6 +215,7 @@ def ensemble_denoising_loss(
     per_member_targets: bool = False,
     location_target: torch.Tensor | None = None,
     target_clip: float | None = None,
+    clip_anchor: torch.Tensor | None = None,
     t: torch.Tensor | None = None,
     noise: torch.Tensor | None = None,
     reference: bool = False,
@@ -225,7 +226,8 @@ def ensemble_denoising_loss(
     ``target_return`` is ``[*batch, 1]`` (one target for all members) or, with
     ``per_member_targets=True``, ``[N, *batch, 1]``; ``location_target``, shaped alike, is what the location
     regression fits instead of ``target_return`` (``None``: ``target_return``); ``target_clip`` bounds both around each
-    member's own location (:meth:`DiffusionCritic.centre`). ``t`` (``[N, *batch]``) and ``noise``
+    member's own location, or around ``clip_anchor`` (raw returns, ``[N, *batch, 1]``: one per member) when it is given
+    (:meth:`DiffusionCritic.centre`). ``t`` (``[N, *batch]``) and ``noise``
     (``[N, *batch, 1]``) are drawn when ``None``. The normaliser is left untouched: update it once,
     outside, with :meth:`ReturnNormalizer.update_`. ``randomness``: as for :func:`ensemble_sample`.
     """
@@ -241,16 +243,19 @@ def ensemble_denoising_loss(
             location_target = location_target.expand(n, *location_target.shape)
     if reference or not isinstance(critic.denoiser, DenoisingMLP):
 
-        def member(member_params, member_target, member_location_target, member_t, member_noise):
+        def member(member_params, member_target, member_location_target, member_anchor, member_t, member_noise):
             with member_params.to_module(critic.denoiser, preserve_module_state=False):
                 return critic.denoising_loss(
                     observation, action, member_target, update_normalizer=False, t=member_t, noise=member_noise,
-                    location_target=member_location_target, target_clip=target_clip,
+                    location_target=member_location_target, target_clip=target_clip, clip_anchor=member_anchor,
                 )
 
-        in_dims = (0, 0, None if location_target is None else 0, 0, 0)
-        return torch.vmap(member, in_dims=in_dims, randomness=randomness)(params, target_return, location_target, t, noise)
-    for name, value in (("target_return", target_return), ("location_target", location_target)):
+        in_dims = (0, 0, None if location_target is None else 0, None if clip_anchor is None else 0, 0, 0)
+        return torch.vmap(member, in_dims=in_dims, randomness=randomness)(
+            params, target_return, location_target, clip_anchor, t, noise
+        )
+    for name, value in (("target_return", target_return), ("location_target", location_target),
+                        ("clip_anchor", clip_anchor)):
         if value is not None and value.shape != (n, *batch, 1):
             raise ValueError(f"{name} has shape {tuple(value.shape)}; expected {(n, *batch, 1)}.")
     stacked = _StackedDenoisingMLP(critic.denoiser, params)
@@ -259,8 +264,11 @@ def ensemble_denoising_loss(
     location_y = None
     if location_target is not None:
         location_y = critic.normalizer.normalize(location_target.detach()).reshape(n, 1, -1, 1)
+    anchor = None
+    if clip_anchor is not None:
+        anchor = critic.normalizer.normalize(clip_anchor.detach()).reshape(n, 1, -1, 1)
     # u = y - m(s, a), see critic.py; the location regression fits location_y (y when None)
-    error, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action), location_y, target_clip)
+    error, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action), location_y, target_clip, anchor)
     flat_t = t.reshape(n, 1, -1, 1)
     flat_noise = noise.reshape(n, 1, -1, 1)
     x_t = critic.schedule.q_sample(chain_u, flat_t, flat_noise)

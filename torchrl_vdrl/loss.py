@@ -25,6 +25,7 @@ from .target import LOCATION_TARGETS, TARGET_POLICIES, SampleSelectionTarget
 
 REDUCTIONS = ("mean", "sum", "none")
 ACTOR_CRITICS = ("online", "target")  # whose return samples eq. 13 differentiates: the critics, or their Polyak targets
+CLIP_CENTRES = ("location", "chain")  # what target_clip centres on: m_i(s, a), or critic i's noiseless chain at (s, a)
 ACTOR_VALUES = ("samples", "location")  # what eq. 13 maximises: the chain's return samples, or the critics' locations
 
 
@@ -128,8 +129,14 @@ class VDRLLoss(LossModule):
             bounded TD error, whose bound is 3 running standard deviations of its critic; here a fixed b, for the
             bound of TorchRL's ``SACLoss`` Huber loss at 1). For the mean a critic learns it is the Huber loss at b: a target
             beyond b pulls as one at b. The distribution it learns is then that of the clipped target, no wider than
-            about b around m: a return law wider than b is not learned. It needs ``location_regression > 0`` (what makes
-            m the critic's mean estimate), else ``ValueError``; the reported ``target_return`` stays eq. 11's.
+            about b around m: a return law wider than b is not learned. Centred on m it needs ``location_regression > 0``
+            (what makes m the critic's mean estimate), else ``ValueError``; the reported ``target_return`` stays eq. 11's.
+        target_clip_centre: what ``target_clip`` centres on: ``"location"`` (m_i(s, a), above) or ``"chain"`` (ours):
+            critic i's own reverse chain at (s, a) run without noise (x_T = 0, no noise added at any step), one extra
+            chain per update without a gradient. For a law symmetric about its mean this noiseless chain ends at the
+            mean (the chain keeps the symmetry), so the clip bounds the target around the critic's *own* mean estimate
+            whatever the location learned: the Huber fixed point of a Huber-loss critic, with no location regression
+            needed (a noisy draw as the centre would not do: the law would reproduce its own spread). Needs ``target_clip``.
         entropy: whether to add SAC's entropy term with automatic temperature (see above); needs an actor
             with a distribution (``get_dist``), else ``ValueError``.
         alpha_init: initial temperature.
@@ -218,6 +225,7 @@ class VDRLLoss(LossModule):
         actor_critics: str = "online",
         actor_value: str = "samples",
         target_clip: float | None = None,
+        target_clip_centre: str = "location",
         entropy: bool = True,
         alpha_init: float = 1.0,
         target_entropy: float | str = "auto",
@@ -249,12 +257,18 @@ class VDRLLoss(LossModule):
             if isinstance(target_clip, bool) or not (isinstance(target_clip, (int, float)) and target_clip > 0
                                                      and math.isfinite(target_clip)):
                 raise ValueError(f"target_clip must be a finite number > 0 (raw return units) or None, got {target_clip!r}.")
-            if not critics[0].location_regression:
+            if target_clip_centre == "location" and not critics[0].location_regression:
                 raise ValueError(
                     "target_clip needs critics with location_regression > 0: the target is clipped around the critics' "
-                    "locations m_i(s, a), which only the location regression makes their mean estimates."
+                    "locations m_i(s, a), which only the location regression makes their mean estimates "
+                    "(or target_clip_centre='chain', which needs no location)."
                 )
+        if target_clip_centre not in CLIP_CENTRES:
+            raise ValueError(f"Unknown target_clip_centre {target_clip_centre!r}; allowed are {CLIP_CENTRES}.")
+        if target_clip_centre != "location" and target_clip is None:
+            raise ValueError(f"target_clip_centre={target_clip_centre!r} needs target_clip: there is no clip to centre.")
         self.target_clip = None if target_clip is None else float(target_clip)
+        self.target_clip_centre = target_clip_centre
         if location_target not in LOCATION_TARGETS:
             raise ValueError(f"Unknown location_target {location_target!r}; allowed are {LOCATION_TARGETS}.")
         if location_target == "expected" and not critics[0].location_regression:
@@ -506,9 +520,14 @@ class VDRLLoss(LossModule):
         # Each of the M targets is scored on the transition's own (s, a).
         scored_inputs = (observation, action) if draws == 1 else (observation.expand(draws, *observation.shape),
                                                                   action.expand(draws, *action.shape))
+        clip_anchor = None
+        if self.target_clip_centre == "chain":
+            clip_anchor = self._chain_centre(observation, action)
+            clip_anchor = clip_anchor if draws == 1 else clip_anchor.unsqueeze(1).expand(-1, draws, *clip_anchor.shape[1:])
         loss = ensemble_denoising_loss(
             self.critic, self.value_network_params, *scored_inputs, target, per_member_targets=independent,
-            location_target=location_target, target_clip=self.target_clip, randomness=self.vmap_randomness,
+            location_target=location_target, target_clip=self.target_clip, clip_anchor=clip_anchor,
+            randomness=self.vmap_randomness,
         ).sum(0)
         if draws > 1:
             # The M-sample estimate of eq. 10's expectation over the target, per transition.
@@ -536,6 +555,16 @@ class VDRLLoss(LossModule):
         if self.check_finite:
             self._check_finite(scored, what)
         return value, scored
+
+    @torch.no_grad()
+    def _chain_centre(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Every critic's noiseless reverse chain at (s, a), raw returns ``[N, *batch, 1]``: the centre of the law it
+        has learned (``target_clip_centre="chain"``)."""
+        n = self.num_value_nets
+        noise = torch.zeros(1, self.critic.noise_draws, 1, *observation.shape[:-1], 1, device=observation.device,
+                            dtype=observation.dtype).expand(n, -1, -1, *observation.shape[:-1], -1)
+        return ensemble_sample(self.critic, self.value_network_params.detach(), observation, action, noise=noise,
+                               randomness=self.vmap_randomness)[:, 0]
 
     @torch.no_grad()
     def _td_error(self, observation: torch.Tensor, action: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
