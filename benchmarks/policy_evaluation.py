@@ -54,6 +54,7 @@ BUDGETS = {
     "self_loop_chain": Budget(updates=18_000, every=3_000, tau=0.1),
     "self_loop_chain_noisy_policy": Budget(updates=18_000, every=3_000, tau=0.1),
     "bimodal_chain": Budget(updates=4_000, every=500, tau=0.02, samples=64),
+    "rare_loss_chain": Budget(updates=4_000, every=500, tau=0.02, samples=64),
 }
 VARIANTS = {
     "default": {},  # VDRLLoss and DiffusionCritic defaults: eq. 11 min, shared chain noise
@@ -109,7 +110,7 @@ def run_one(mdp_name: str, seed: int, variants: list[str], budget: Budget, cells
                            seed=seed, num_samples=budget.samples)
     history = run.run(budget.updates, budget.every)
     return {"mdp": mdp_name, "seed": seed, "tau": budget.tau, "seconds": time.perf_counter() - start, "history": history,
-            "mean_abs_q": run.true_q.abs().mean().item()}
+            "mean_abs_q": run.true_q.abs().mean().item(), "low_probability": run.mdp.low_probability}
 
 
 def _signature(result: dict) -> tuple:
@@ -174,8 +175,12 @@ def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
                                   "no 5% target here")
                 if when == "final" and _final(results, mdp, "default", "mode_low"):
                     low, high, between = (statistics.fmean(_final(results, mdp, "default", k)) for k in ("mode_low", "mode_high", "between"))
-                    check("both modes", min(low, high) >= MODE_MASS and between <= BETWEEN_MASS,
-                          f"mass {low:.2f} / {high:.2f} at the atoms, {between:.2f} between (>= {MODE_MASS}, <= {BETWEEN_MASS})")
+                    # MODE_MASS of a fair coin's atom (0.5), in proportion for an unfair one
+                    p = first.get("low_probability", 0.5)
+                    need = (MODE_MASS * p / 0.5, MODE_MASS * (1 - p) / 0.5)
+                    check("both modes", low >= need[0] and high >= need[1] and between <= BETWEEN_MASS,
+                          f"mass {low:.2f} / {high:.2f} at the atoms, {between:.2f} between "
+                          f"(>= {need[0]:.2f} / {need[1]:.2f}, <= {BETWEEN_MASS})")
             if "mean" in variants and regression <= REGRESSION_WITHIN:
                 mean = statistics.fmean(figures(results, mdp, "mean", "relative_bias"))
                 check(f"|bias| selection=mean <= {RELATIVE_BIAS_MEAN:.0%}", abs(mean) <= RELATIVE_BIAS_MEAN, f"{abs(mean):.2%}")

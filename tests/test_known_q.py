@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_vdrl.known_q import MDPS, LinearQuadraticMDP, PolicyEvaluation, SelfLoopChain, _curvature_ratio
+from torchrl_vdrl.known_q import MDPS, BimodalChain, LinearQuadraticMDP, PolicyEvaluation, SelfLoopChain, _curvature_ratio
 
 
 @pytest.mark.parametrize("name", list(MDPS))
@@ -15,7 +15,7 @@ def test_closed_form_q_satisfies_the_bellman_equation(name):
     next_action = mdp.policy()(next_td)["action"]
     alive = (~data["next", "terminated"]).squeeze(-1)
     reward = data["next", "reward"]
-    if name == "bimodal_chain":  # a reward holds one toss of the coin: check the atoms of the return
+    if isinstance(mdp, BimodalChain):  # a reward holds one toss of the coin: check the atoms of the return
         atoms = mdp.return_atoms(data["observation"], data["action"])
         next_atoms = mdp.return_atoms(data["next", "observation"], next_action)
         assert (atoms[~alive] - reward[~alive]).abs().min(-1).values.max() < 1e-5  # the last reward is an atom
@@ -28,6 +28,23 @@ def test_closed_form_q_satisfies_the_bellman_equation(name):
         q = mdp.q(data["observation"], data["action"])
         target = reward.squeeze(-1) + mdp.gamma * alive * next_q.view(draws, -1).mean(0)
         torch.testing.assert_close(q, target, rtol=1e-5, atol=2e-2 if draws > 1 else 1e-4)
+
+
+@pytest.mark.parametrize("name, low", [("bimodal_chain", 0.5), ("rare_loss_chain", 0.1)])
+def test_coin_chains_pay_the_lower_atom_with_its_probability_and_q_is_the_weighted_mean(name, low):
+    mdp = MDPS[name]()
+    data = mdp.sample(20_000, torch.Generator().manual_seed(1))
+    last = data["next", "terminated"].squeeze(-1)
+    atoms = mdp.return_atoms(data["observation"][last], data["action"][last])
+    paid_low = (data["next", "reward"][last].squeeze(-1) - atoms[:, 0]).abs() < 1e-5
+    assert abs(paid_low.float().mean().item() - low) < 0.02  # ~6 600 tosses: 4 standard errors at p = 0.1
+    q = mdp.q(data["observation"], data["action"])
+    all_atoms = mdp.return_atoms(data["observation"], data["action"])
+    torch.testing.assert_close(q, low * all_atoms[:, 0] + (1 - low) * all_atoms[:, 1])
+    if low != 0.5:  # the skew: the mean lies below the median (the upper atom) by 2 c p
+        torch.testing.assert_close(all_atoms[:, 1] - q, 2 * mdp.c * low * mdp.gamma ** (mdp._split(data["observation"])[0] - 1).float())
+    with pytest.raises(ValueError, match="low_probability must lie in \\(0, 1\\), got 1.0"):
+        BimodalChain(low_probability=1.0)
 
 
 @pytest.mark.parametrize("name", list(MDPS))

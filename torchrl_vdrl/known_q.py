@@ -15,7 +15,9 @@ evaluated, and Q^pi(s, a), dQ^pi/da and, for the stochastic one, the whole retur
   policy (``self_loop_chain_noisy_policy``) the return has a spread, as under any stochastic actor.
 - :class:`BimodalChain`: H steps, the last pays a fair coin of +-c on top of a deterministic reward and
   terminates; the return given (s, a) is a two-point distribution, known, with both points reached only
-  through the bootstrap.
+  through the bootstrap. With an unfair coin (``rare_loss_chain``: the lower atom 10 below the upper, with
+  probability 0.1) the law is skewed, as a return with a rare fall is: its mean lies 1 below the upper atom, its
+  median on it, so a critic whose loss is robust (a Huber loss, a clipped target) is pulled toward the median.
 
 :class:`PolicyEvaluation` trains :class:`~torchrl_vdrl.VDRLLoss` critics (through ``value_loss``, the real
 eq. 10-11 path, with its ``SoftUpdate`` targets and return normaliser) and a clipped-double-Q regression
@@ -97,9 +99,11 @@ class KnownQMDP:
         return torch.ones(observation.shape[:-1], dtype=torch.bool)
 
     def return_atoms(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
-        """The return distribution's support points ``[*batch, n]`` (equal weights), or ``None`` when the return
-        is deterministic."""
+        """The return distribution's two support points ``[*batch, 2]``, lower first (the lower one has probability
+        ``low_probability``), or ``None`` when the return is deterministic."""
         return None
+
+    low_probability = 0.5
 
 
 def _transitions(observation, action, next_observation, reward, terminated) -> TensorDict:
@@ -230,15 +234,20 @@ class BimodalChain(KnownQMDP):
     """H steps with a context u in [-1, 1] that stays fixed; the last step pays m + u + c * coin and terminates.
 
     Observation ``[k / H, u]``, k the steps to go. r = -a^2 / 2 on every step, plus, when k = 1,
-    m + u + c * coin with a fair coin in {-1, +1}. The policy a = 0 gives the return from (k, u, a):
-    -a^2 / 2 + gamma^(k-1) (m + u +- c), two equally likely points 2 c gamma^(k-1) apart; for k > 1 they are
-    reached only through the bootstrap, so a critic has them right only if its targets keep both modes.
+    m + u + c * coin with a coin in {-1, +1}, -1 with probability ``low_probability`` (a fair coin by default).
+    The policy a = 0 gives the return from (k, u, a): -a^2 / 2 + gamma^(k-1) (m + u +- c), two points
+    2 c gamma^(k-1) apart; for k > 1 they are reached only through the bootstrap, so a critic has them right only
+    if its targets keep both modes.
     """
 
     observation_dim, action_dim = 2, 1
 
-    def __init__(self, horizon: int = 3, gap: float = 2.0, offset: float = 4.0, gamma: float = 0.99) -> None:
+    def __init__(self, horizon: int = 3, gap: float = 2.0, offset: float = 4.0, gamma: float = 0.99,
+                 low_probability: float = 0.5) -> None:
+        if not 0 < low_probability < 1:
+            raise ValueError(f"low_probability must lie in (0, 1), got {low_probability!r}.")
         self.horizon, self.c, self.m, self.gamma = horizon, gap, offset, gamma
+        self.low_probability = low_probability
 
     def policy_weight(self):
         return torch.zeros(2, 1)
@@ -251,7 +260,10 @@ class BimodalChain(KnownQMDP):
         k = torch.randint(1, self.horizon + 1, (batch_size,), generator=generator)
         u = torch.rand(batch_size, generator=generator) * 2 - 1
         a = torch.rand(batch_size, 1, generator=generator) * 2 - 1
-        coin = torch.randint(0, 2, (batch_size,), generator=generator) * 2 - 1
+        if self.low_probability == 0.5:  # the fair coin's own draw, so that its stored results stay reproducible
+            coin = torch.randint(0, 2, (batch_size,), generator=generator) * 2 - 1
+        else:
+            coin = torch.where(torch.rand(batch_size, generator=generator) < self.low_probability, -1, 1)
         last = k == 1
         reward = -0.5 * a.square().sum(-1) + last * (self.m + u + self.c * coin)
         obs = torch.stack([k / self.horizon, u], -1).float()
@@ -275,7 +287,8 @@ class BimodalChain(KnownQMDP):
         return torch.stack([base - spread, base + spread], -1).float()
 
     def q(self, observation, action):
-        return self.return_atoms(observation, action).mean(-1)
+        atoms = self.return_atoms(observation, action)
+        return self.low_probability * atoms[..., 0] + (1 - self.low_probability) * atoms[..., 1]
 
     def dq_da(self, observation, action):
         return -action
@@ -287,6 +300,7 @@ MDPS: dict[str, Callable[[], KnownQMDP]] = {
     "self_loop_chain_noisy_policy": partial(SelfLoopChain, policy_std=0.5),
     "linear_quadratic_noisy_policy": partial(LinearQuadraticMDP, policy_std=0.4),
     "bimodal_chain": BimodalChain,
+    "rare_loss_chain": partial(BimodalChain, gap=5.0, low_probability=0.1),
 }
 
 
@@ -551,7 +565,7 @@ class PolicyEvaluation:
         }
         atoms = self.mdp.return_atoms(observation, action)
         if atoms is not None:
-            out.update(_shape(samples[0], atoms, self.mdp.bootstraps(observation)))
+            out.update(_shape(samples[0], atoms, self.mdp.bootstraps(observation), self.mdp.low_probability))
         return out
 
     def _diffusion_curvature(self, loss: VDRLLoss, params: TensorDictBase, observation, action) -> float:
@@ -568,15 +582,16 @@ class PolicyEvaluation:
                 self.mdp, observation, action)
 
 
-def _shape(samples: torch.Tensor, atoms: torch.Tensor, keep: torch.Tensor) -> dict[str, float]:
-    """Mass near each of two equally likely atoms, mass elsewhere, and W1, for samples ``[K, B]``, atoms ``[B, 2]``."""
+def _shape(samples: torch.Tensor, atoms: torch.Tensor, keep: torch.Tensor, low_probability: float) -> dict[str, float]:
+    """Mass near each of two atoms (the lower with probability ``low_probability``), mass elsewhere, and W1, for
+    samples ``[K, B]``, atoms ``[B, 2]``."""
     samples, atoms = samples[:, keep], atoms[keep]
     gap = atoms[:, 1] - atoms[:, 0]
     low = ((samples - atoms[:, 0]).abs() < gap / 4).float().mean(0)
     high = ((samples - atoms[:, 1]).abs() < gap / 4).float().mean(0)
     k = samples.shape[0]
     quantile_levels = (torch.arange(k) + 0.5) / k
-    true_quantiles = torch.where(quantile_levels.unsqueeze(-1) < 0.5, atoms[:, 0], atoms[:, 1])  # [K, B]
+    true_quantiles = torch.where(quantile_levels.unsqueeze(-1) < low_probability, atoms[:, 0], atoms[:, 1])  # [K, B]
     w1 = (samples.sort(0).values - true_quantiles).abs().mean()
     return {"mode_low": low.mean().item(), "mode_high": high.mean().item(), "between": (1 - low - high).mean().item(),
             "w1": w1.item()}
