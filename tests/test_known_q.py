@@ -114,3 +114,17 @@ def test_supervised_control_fits_the_true_q_on_the_same_batches():
     assert abs(after["relative_bias"]) < 0.03
     with pytest.raises(ValueError, match="'supervised' names a baseline"):
         PolicyEvaluation(LinearQuadraticMDP(), {"supervised": {}})
+
+
+def test_clipped_target_prices_a_rare_loss_at_the_huber_location_not_the_mean():
+    """One terminal step paying x_hi, or x_hi - 10 with probability 0.1 (no bootstrap): the mean is x_hi - 1, the Huber
+    location at b = 1 x_hi - 0.11. A critic clipping its targets to +-1 around its own chain lands on the latter, 0.89
+    above Q (0.85 / 0.77 measured at 400 updates, seeds 0 / 1), where the regression critic on the same batches is
+    within 0.15 of Q: the bounded loss weighs the rare loss at a tenth of its size (docs/results.md, fifteenth session)."""
+    mdp = BimodalChain(horizon=1, gap=5.0, low_probability=0.1)
+    clipped = {"loss": {"target_clip": 1.0, "target_clip_centre": "chain"}}
+    run = PolicyEvaluation(mdp, {"clipped": clipped}, num_cells=(64, 64), lr=1e-3, tau=0.1, batch_size=128, seed=0,
+                           num_samples=32)
+    final = run.run(400, 400)[-1]
+    assert 0.6 < final["clipped"]["bias"] < 1.1
+    assert abs(final["regression"]["bias"]) < 0.3
