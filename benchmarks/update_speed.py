@@ -12,7 +12,9 @@ critic-only step (its critics' loss alone, what ``algo.policy_delay`` = k runs k
 (all updates of one mode interleaved, one call of each in turn),
 and the mean update at ``--policy-delay`` (default 2) is derived from the two. The eager VDRL update is also timed
 with eq. 13's reverse chain differentiated by autograd (``vdrl_autograd_chain``), the path before the hand-written
-backward of ``torchrl_vdrl/chain_gradient.py``. Issue #12's targets are printed beside the figures.
+backward of ``torchrl_vdrl/chain_gradient.py``, and with that backward walking every row of the chain
+(``vdrl_dense_backward``, what it does on a GPU) instead of the selected critic's rows alone (on a CPU). Issue
+#12's targets are printed beside the figures.
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
-from torchrl_vdrl.chain_gradient import autograd_reverse_chain
+from torchrl_vdrl.chain_gradient import autograd_reverse_chain, dense_chain_backward
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,9 +85,9 @@ def make_update(loss, critic_only: bool = False):
     return _recipe_make_update()(loss, optimizers, SoftUpdate(loss, tau=0.005), actor_step=not critic_only)
 
 
-def _with_autograd_chain(update):
+def _inside(context, update):
     def run(data):
-        with autograd_reverse_chain():
+        with context():
             return update(data)
 
     return run
@@ -150,7 +152,9 @@ def vdrl_flops(args):
     time_table = 2 * t * (e * 2 * e + 2 * e * e + e * w)
     chain = lambda rows: n * (condition + time_table + t * rows * per_step_row)  # noqa: E731
     target = chain(b)  # no grad
-    actor_chain = chain(k * b) * 2  # forward + input-gradient backward (critic weights detached)
+    # forward + input-gradient backward (critic weights detached), the backward on the rows of the critic eq. 13's
+    # min selects (one of n; on a CPU the backward walks those alone, chain_gradient.py)
+    actor_chain = chain(k * b) + chain(k * b) / n
     denoise = 3 * n * (condition + b * per_step_row)  # forward + input and weight gradients
     actor_net = mlp_flops(b, [o, w, w, 2 * a])
     actors = actor_net + 3 * actor_net  # target policy on s' (no grad), policy on s with backward
@@ -213,15 +217,17 @@ def main():
     if device.type == "cuda":
         results["device_name"] = torch.cuda.get_device_name()
     variants = (("vdrl", make_vdrl, False), ("vdrl_autograd_chain", make_vdrl, False),
-                ("vdrl_critic_only", make_vdrl, True), ("sac", make_sac, False))
+                ("vdrl_dense_backward", make_vdrl, False), ("vdrl_critic_only", make_vdrl, True),
+                ("sac", make_sac, False))
+    contexts = {"vdrl_autograd_chain": autograd_reverse_chain, "vdrl_dense_backward": dense_chain_backward}
     for mode in modes:
         updates = {}
         for name, factory, critic_only in variants:
-            if name == "vdrl_autograd_chain" and mode != "eager":
+            if name in contexts and mode != "eager":
                 continue  # inside torch.compile the chain always runs through autograd
             update = make_update(factory(args, device), critic_only)
-            if name == "vdrl_autograd_chain":
-                update = _with_autograd_chain(update)
+            if name in contexts:
+                update = _inside(contexts[name], update)
             if mode == "compile":
                 update = torch.compile(update)
                 start = time.perf_counter()
@@ -248,6 +254,8 @@ def main():
         if mode == "eager":
             rows.append(("update, eager, chain through autograd", results["vdrl_autograd_chain_eager_ms"],
                          results["sac_eager_ms"], ""))
+            rows.append(("update, eager, backward on every row", results["vdrl_dense_backward_eager_ms"],
+                         results["sac_eager_ms"], ""))
     rows.append(("GFLOP per update", results["vdrl_gflop"], results["sac_gflop"], ""))
     rows.append(("actor inference, 1 obs (ms)", results["vdrl_inference_ms"], results["sac_inference_ms"], ""))
     print(f"\n| {'figure':38s} | {'VDRL':>9s} | {'SAC':>9s} | {'VDRL / SAC':>10s} | target (#12) |")
@@ -261,6 +269,10 @@ def main():
               f"matmul ({results['matmul_gflops']:.1f} GFLOP/s, same run; target >= 0.5)")
     hand, autograd = results["vdrl_eager_ms"], results["vdrl_autograd_chain_eager_ms"]
     print(f"eq. 13's chain by hand: {hand:.2f} ms against {autograd:.2f} ms through autograd ({autograd / hand:.2f}x)")
+    if device.type == "cpu":
+        dense = results["vdrl_dense_backward_eager_ms"]
+        print(f"its backward on the selected critic's rows: {hand:.2f} ms against {dense:.2f} ms on every row "
+              f"({dense / hand:.2f}x)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -1,11 +1,13 @@
 """The hand-written backward of the reverse chain (chain_gradient.py) against autograd, vmap and torch.func."""
+import contextlib
+
 import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
 
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
-from torchrl_vdrl.chain_gradient import autograd_reverse_chain
+from torchrl_vdrl.chain_gradient import autograd_reverse_chain, dense_chain_backward
 from torchrl_vdrl.ensemble import ensemble_sample
 
 from .conftest import make_batch, make_tanh_actor
@@ -143,3 +145,31 @@ def test_actor_loss_gradient_is_the_same_on_both_paths():
     for g_hand, g_autograd in zip(grads[0][1], grads[1][1]):
         assert g_hand.abs().sum() > 0
         torch.testing.assert_close(g_hand, g_autograd, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("dense", [False, True])
+def test_backward_with_zero_gradient_rows_equals_autograd(dense):
+    """Eq. 13's min passes the gradient to one member per row: the CPU backward walks only the rows with a gradient,
+    the dense walk (the GPU's) all of them; both equal autograd when whole rows, and a whole member, get none."""
+    critic, params = _ensemble()
+    obs, act = torch.randn(7, 3), torch.rand(7, 2) * 2 - 1
+    noise = torch.randn(2, critic.num_steps, 3, 7, 1)
+    weights = torch.randn(2, 3, 7, 1)
+    weights[0, :, :4] = 0  # member 0: batch rows 0-3 get no gradient from any sample
+    weights[0, 1, 5] = 0  # and one (sample, batch) row alone
+    weights[1, :, 4:] = 0  # member 1: rows 4-6 none
+
+    def grads(upstream):
+        action = act.clone().requires_grad_()
+        out = ensemble_sample(critic, params, obs, action, 3, noise=noise)
+        with dense_chain_backward() if dense else contextlib.nullcontext():
+            return _graph_names(out), torch.autograd.grad((out * upstream).sum(), action)[0]
+
+    for upstream in (weights, weights * torch.tensor([1.0, 0.0]).view(2, 1, 1, 1)):  # the second: member 1 none
+        graph, fast = grads(upstream)
+        with autograd_reverse_chain():
+            _, expected = grads(upstream)
+        reached = upstream.ne(0).any(0).any(0).squeeze(-1)  # batch rows with a gradient from some member
+        assert HAND_NODE in graph and reached.any()
+        assert (fast[reached].abs().sum(-1) > 0).all() and (fast[~reached] == 0).all()
+        torch.testing.assert_close(fast, expected, rtol=1e-4, atol=1e-6)

@@ -10,7 +10,11 @@ only through the condition c = W_c [s, a] + b, the first-layer term that is the 
 and d Z / d h_1(t) comes from walking the steps back: per step and hidden layer one transposed matmul and one
 product with the activation's derivative, kept from the forward pass (one fused Mish kernel returns value and
 derivative), plus the clip mask and the posterior step's two coefficients. Autograd carries d Z / d c on to (s, a)
-(one matmul) and through the location head, which is outside the chain.
+(one matmul) and through the location head, which is outside the chain. Every (member, sample, batch) row of the
+chain evolves on its own, and eq. 13's min over the critics passes the gradient to the selected member's row alone:
+on a CPU the backward walks only the rows that reach the loss with a gradient (with two critics, half the rows and
+half the backward's matmuls; exact, since a row without one contributes zero), on a GPU every row (finding the rows
+would synchronise the host and break CUDA-graph capture).
 
 The fast path covers :class:`~torchrl_vdrl.denoiser.DenoisingMLP` with Mish activations (the paper's) in the
 stacked ensemble, whenever the weights are detached and a gradient is asked for (and the reverse variance is a
@@ -30,6 +34,22 @@ from .activations import Mish, _transformed, mish_and_derivative
 from .schedule import NoiseSchedule
 
 _enabled = True
+# The backward walks only the rows with a gradient on a CPU, where finding them (a host-side index) is free; on a GPU
+# it would be a synchronisation and would break CUDA-graph capture, so there every row is walked.
+_select_rows = True
+
+
+@contextlib.contextmanager
+def dense_chain_backward() -> Iterator[None]:
+    """Inside this block the hand-written backward walks every row of the chain, as it does on a GPU, also on a CPU
+    (for checks and for ``benchmarks/update_speed.py``'s comparison); outside it, on a CPU, it walks only the rows
+    that reach the loss with a gradient (eq. 13's min: the selected critic's)."""
+    global _select_rows
+    previous, _select_rows = _select_rows, False
+    try:
+        yield
+    finally:
+        _select_rows = previous
 
 
 @contextlib.contextmanager
@@ -84,6 +104,8 @@ class _ChainWithConditionGradient(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_output: torch.Tensor):
+        if _select_rows and grad_output.device.type == "cpu":
+            return _backward_nonzero_rows(ctx, grad_output), None, None, None, None, None, None
         num_steps, n, k, b = ctx.shape
         grad = grad_output  # d L / d x_{t-1}, [N, K, B, 1]
         grad_condition = None
@@ -106,6 +128,42 @@ class _ChainWithConditionGradient(torch.autograd.Function):
             grad_condition = step_condition if grad_condition is None else grad_condition.add_(step_condition)
             grad = grad_x
         return grad_condition, None, None, None, None, None, None
+
+
+def _backward_nonzero_rows(ctx, grad_output: torch.Tensor) -> torch.Tensor:
+    """The backward above, walked only along the chains whose incoming gradient is not zero.
+
+    Each (member, sample, batch) row of the chain evolves on its own, so a row that reaches the loss with a zero
+    gradient contributes exactly zero to d L / d condition. Eq. 13's min over the critics passes the gradient to
+    the selected member alone: with two critics, half the rows, so half the backward's matmuls (one ``mm`` per
+    member on its own rows instead of one ``bmm`` over all). The gradient of h_1 is summed over the steps per row
+    and added to the condition's gradient once, at the end."""
+    num_steps, n, k, b = ctx.shape
+    grad_condition = grad_output.new_zeros(n, 1, b, ctx.input_weight.shape[-2])
+    for member in range(n):
+        rows = grad_output[member].reshape(k * b).nonzero().squeeze(-1)
+        if rows.numel() == 0:
+            continue
+        grad = grad_output[member].reshape(k * b, 1).index_select(0, rows)
+        layers = [weight[member] for weight, _ in reversed(ctx.layers)]
+        input_weight = ctx.input_weight[member]
+        total = None  # d L / d h_1 summed over the steps, per row
+        for t in range(num_steps):
+            index = num_steps - 1 - t
+            sqrt_ab, sqrt_ratio, coef1, coef2, _ = ctx.coefficients[t]
+            grad_x0 = grad * coef1
+            if ctx.masks:
+                grad_x0 = grad_x0 * ctx.masks[index][member].reshape(k * b, 1).index_select(0, rows)
+            grad_x = torch.add(grad * coef2, grad_x0, alpha=sqrt_ab)
+            h = grad_x0 * -sqrt_ratio
+            for weight, derivative in zip(layers, reversed(ctx.derivatives[index])):
+                h = h * weight if weight.shape[-2] == 1 else torch.mm(h, weight)
+                h = h.mul_(derivative[member].index_select(0, rows))
+            grad_x = grad_x.add_(torch.mm(h, input_weight))
+            total = h if total is None else total.add_(h)
+            grad = grad_x
+        grad_condition[member, 0].index_add_(0, rows % b, total)
+    return grad_condition
 
 
 def _body_layers(body: nn.Sequential) -> list[int] | None:
