@@ -135,6 +135,16 @@ def test_chain_centred_target_clip_needs_no_location_regression_but_a_clip():
     assert (loss.target_clip, loss.target_clip_centre, loss.critic.location_regression) == (1.0, "chain", 0.0)
 
 
+def test_one_sided_target_clip_needs_a_clip_and_reaches_the_loss():
+    with pytest.raises(ConfigError, match="target_clip_side=above needs algo.target_clip"):
+        validate_config(config("algo.target_clip_side=above"))
+    with pytest.raises(ConfigError, match="algo.target_clip_side='up' is not allowed"):
+        validate_config(config("algo.target_clip=1.0", "algo.target_clip_centre=chain", "algo.target_clip_side=up"))
+    loss = _built_loss("env=InvertedPendulum", "algo.target_clip=1.0", "algo.target_clip_centre=chain",
+                       "algo.target_clip_side=above")
+    assert (loss.target_clip, loss.target_clip_side) == (1.0, "above")
+
+
 def test_huber_location_loss_without_a_location_regression_is_refused():
     with pytest.raises(ConfigError, match="location_loss=smooth_l1 needs diffusion.location_regression > 0"):
         validate_config(config("diffusion.location_loss=smooth_l1"))

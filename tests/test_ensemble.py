@@ -53,10 +53,12 @@ def test_batched_sample_matches_vmap_in_values_and_gradients(num_samples, varian
 
 
 @pytest.mark.parametrize("per_member", [False, True])
-@pytest.mark.parametrize("location_target, variance, clip, anchored", [
-    (False, "posterior", None, False), (True, "posterior", None, False), (False, "learned", None, False),
-    (True, "posterior", 15.0, False), (True, "posterior", 15.0, True), (False, "posterior", 15.0, True)])
-def test_batched_denoising_loss_matches_vmap(per_member, location_target, variance, clip, anchored):
+@pytest.mark.parametrize("location_target, variance, clip, anchored, side", [
+    (False, "posterior", None, False, "both"), (True, "posterior", None, False, "both"),
+    (False, "learned", None, False, "both"), (True, "posterior", 15.0, False, "both"),
+    (True, "posterior", 15.0, True, "both"), (False, "posterior", 15.0, True, "both"),
+    (True, "posterior", 15.0, True, "above"), (False, "posterior", 15.0, True, "below")])
+def test_batched_denoising_loss_matches_vmap(per_member, location_target, variance, clip, anchored, side):
     critic, params = _members(variance=variance)
     obs, act = torch.randn(6, 3), torch.randn(6, 2)
     target = torch.randn(3, 6, 1) * 20 + 100 if per_member else torch.randn(6, 1) * 20 + 100
@@ -70,7 +72,7 @@ def test_batched_denoising_loss_matches_vmap(per_member, location_target, varian
     for reference in (False, True):
         out = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
                                       noise=noise, reference=reference, location_target=fitted, target_clip=clip,
-                                      clip_anchor=anchor)
+                                      clip_anchor=anchor, target_clip_side=side)
         results.append((out, torch.autograd.grad(out.sum(), _leaves(params))))
     if clip is not None:  # the bound binds on some elements, so the clamp's (zero) gradient is compared too
         unclipped = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
@@ -78,8 +80,13 @@ def test_batched_denoising_loss_matches_vmap(per_member, location_target, varian
         assert not torch.allclose(unclipped, results[0][0])
     if anchored:  # the anchor, not the location, centres the clip
         located = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
-                                          noise=noise, location_target=fitted, target_clip=clip)
+                                          noise=noise, location_target=fitted, target_clip=clip,
+                                          target_clip_side=side)
         assert not torch.allclose(located, results[0][0])
+    if side != "both":  # one side alone moves fewer targets than both
+        both = ensemble_denoising_loss(critic, params, obs, act, target, per_member_targets=per_member, t=t,
+                                       noise=noise, location_target=fitted, target_clip=clip, clip_anchor=anchor)
+        assert not torch.allclose(both, results[0][0])
     torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-5, atol=1e-5)
     for g_fast, g_ref in zip(results[0][1], results[1][1]):
         torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-5)

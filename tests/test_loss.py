@@ -440,8 +440,8 @@ def _spy_centred_targets(monkeypatch, loss) -> dict:
     seen = {}
     real = loss.critic.centre
 
-    def spy(y, location, location_y=None, clip=None, anchor=None):
-        error, chain_u = real(y, location, location_y, clip, anchor)
+    def spy(y, location, location_y=None, clip=None, anchor=None, side="both"):
+        error, chain_u = real(y, location, location_y, clip, anchor, side)
         m = 0.0 if location is None else location.detach()
         seen.update(target=loss.critic.normalizer.denormalize((chain_u + m).detach()),
                     location_target=loss.critic.normalizer.denormalize((error + m).detach()))
@@ -469,19 +469,22 @@ def _locations(loss, data) -> torch.Tensor:
 
 def _assert_targets_clipped_around(monkeypatch, loss, selection, centres_of) -> dict:
     """Eq. 10 fits c_i + clamp(y - c_i, -b, b) for each critic i, c = ``centres_of(loss, data)``, with b the median
-    distance (some elements clipped, some not); the reported target stays eq. 11's. Returns what the critic saw."""
+    distance (some elements clipped, some not), or only its upper or lower bound (``loss.target_clip_side``); the
+    reported target stays eq. 11's. Returns what the critic saw."""
     data = _batch_with_terminals()
     target = _expected_targets(loss, data, seed=6).detach()  # [N, 16, 1]
     target = target.min(0).values if selection == "min" else target
     centres = centres_of(loss, data)
-    loss.target_clip = float((target - centres).abs().median())
-    expected = centres + (target - centres).clamp(-loss.target_clip, loss.target_clip)
+    loss.target_clip = b = float((target - centres).abs().median())
+    side = loss.target_clip_side
+    expected = centres + (target - centres).clamp(None if side == "above" else -b, None if side == "below" else b)
     seen = _spy_centred_targets(monkeypatch, loss)
     torch.manual_seed(6)
     _, info = loss.value_loss(data.clone())
     torch.testing.assert_close(seen["target"].reshape(expected.shape), expected, rtol=1e-4, atol=1e-4)
-    clipped = (target - centres).abs() > loss.target_clip
-    assert 0 < clipped.float().mean() < 1
+    distance = target - centres
+    moved = {"both": distance.abs() > b, "above": distance > b, "below": distance < -b}[side]
+    assert 0 < moved.float().mean() < 1  # some targets clipped, some not
     reported = target if selection == "min" else target.mean(0)
     torch.testing.assert_close(info["target_return"], reported.squeeze(-1), rtol=1e-4, atol=1e-4)
     return seen
@@ -512,11 +515,27 @@ def test_chain_centred_clip_bounds_each_critics_target_around_its_own_noiseless_
     _assert_targets_clipped_around(monkeypatch, loss, selection, _noiseless_chains)
 
 
+@pytest.mark.parametrize("side", ["above", "below"])
+def test_one_sided_clip_moves_only_the_targets_beyond_b_on_its_side(monkeypatch, side):
+    # target_clip_side="above": critic i fits min(y, c_i + b), a target far below its centre as it is; "below" the mirror.
+    loss = _perturbed_loss(_regressed_critic(detach=False), selection="min", target_clip=1.0, target_clip_centre="chain",
+                           target_clip_side=side).eval()
+    seen = _assert_targets_clipped_around(monkeypatch, loss, "min", _noiseless_chains)
+    centres = _noiseless_chains(loss, _batch_with_terminals())
+    distance = seen["target"].reshape(centres.shape) - centres
+    beyond = distance < -loss.target_clip - 1e-3 if side == "above" else distance > loss.target_clip + 1e-3
+    assert beyond.any()  # a target left beyond b on the unbounded side
+
+
 def test_chain_centre_needs_a_clip_and_is_one_of_the_allowed():
     with pytest.raises(ValueError, match="target_clip_centre='chain' needs target_clip"):
         VDRLLoss(make_tanh_actor(), make_critic(), target_clip_centre="chain")
     with pytest.raises(ValueError, match="Unknown target_clip_centre 'mean'"):
         VDRLLoss(make_tanh_actor(), make_critic(), target_clip=1.0, target_clip_centre="mean")
+    with pytest.raises(ValueError, match="target_clip_side='above' needs target_clip"):
+        VDRLLoss(make_tanh_actor(), make_critic(), target_clip_side="above")
+    with pytest.raises(ValueError, match="Unknown target_clip_side 'up'; allowed are"):
+        VDRLLoss(make_tanh_actor(), make_critic(), target_clip=1.0, target_clip_centre="chain", target_clip_side="up")
 
 
 def test_target_clip_bounds_the_expected_location_target_too(monkeypatch):

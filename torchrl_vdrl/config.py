@@ -9,7 +9,7 @@ from __future__ import annotations
 from numbers import Number
 from typing import Any
 
-from .critic import LOSS_SHAPES
+from .critic import CLIP_SIDES, LOSS_SHAPES
 from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
 from .loss import ACTOR_CRITICS, ACTOR_VALUES, CLIP_CENTRES
@@ -128,6 +128,11 @@ def validate_config(cfg: Any) -> None:
             if centre != "location" and cfg.algo.get("target_clip") is None:
                 raise ConfigError(f"algo.target_clip_centre={centre} needs algo.target_clip (the clip it centres); set "
                                   "a bound or leave the centre at location.")
+        if "target_clip_side" in cfg.algo:  # absent from runs saved before the key existed
+            _check(cfg, "algo.target_clip_side", lambda v: v in CLIP_SIDES, f"one of {CLIP_SIDES}")
+            if cfg.algo.target_clip_side != "both" and cfg.algo.get("target_clip") is None:
+                raise ConfigError(f"algo.target_clip_side={cfg.algo.target_clip_side} needs algo.target_clip (the clip "
+                                  "it sides); set a bound or leave the side at both.")
         if cfg.algo.get("target_clip") is not None:
             _check(cfg, "algo.target_clip", lambda v: _number(v) and 0 < v < float("inf"), "null or a finite number > 0")
             if centre == "location" and not cfg.diffusion.location_regression:

@@ -37,6 +37,9 @@ from .denoiser import DenoisingMLP, has_location_head
 from .normalization import ReturnNormalizer
 from .schedule import NoiseSchedule
 
+# Which side of its centre a clipped eq. 11 target is bounded on (VDRLLoss(target_clip_side=)).
+CLIP_SIDES = ("both", "above", "below")
+
 # The shapes of eq. 10's and of the location regression's distance: the squared error, or twice TorchRL's Huber at 1
 # (SACLoss's default loss_function): the same below an error of 1, linear beyond.
 LOSS_SHAPES = ("l2", "smooth_l1")
@@ -275,6 +278,7 @@ class DiffusionCritic(TensorDictModuleBase):
         location_target: torch.Tensor | None = None,
         target_clip: float | None = None,
         clip_anchor: torch.Tensor | None = None,
+        target_clip_side: str = "both",
     ) -> torch.Tensor:
         """Eq. 10 per element, shape ``[*batch]``: || eps - eps_theta(sqrt(ab_t) y + sqrt(1 - ab_t) eps, t, s, a) ||^2
         with y the normalised ``target_return`` (shape ``[*batch, 1]``), t uniform over the T steps and
@@ -282,7 +286,7 @@ class DiffusionCritic(TensorDictModuleBase):
         location head, eps_theta's input is centred: u_t = sqrt(ab_t) (y - m(s, a)) + sqrt(1 - ab_t) eps.
         ``location_target`` (raw returns, shaped like ``target_return``; ``None``: ``target_return``) is what the
         location regression fits; ``target_clip`` bounds both targets around m(s, a), or around ``clip_anchor`` (raw
-        returns, shaped like ``target_return``) when it is given (see :meth:`centre`).
+        returns, shaped like ``target_return``) when it is given, on ``target_clip_side`` (see :meth:`centre`).
 
         In training mode, and unless ``update_normalizer=False``, the targets first update the
         normalisation statistics (the way batch norm updates its running statistics).
@@ -297,7 +301,8 @@ class DiffusionCritic(TensorDictModuleBase):
         y = self.normalizer.normalize(target_return.detach())
         location_y = None if location_target is None else self.normalizer.normalize(location_target.detach())
         anchor = None if clip_anchor is None else self.normalizer.normalize(clip_anchor.detach())
-        error, chain_u = self.centre(y, self.denoiser.location(observation, action), location_y, target_clip, anchor)
+        error, chain_u = self.centre(y, self.denoiser.location(observation, action), location_y, target_clip, anchor,
+                                     target_clip_side)
         if t is None:
             t = torch.randint(0, self.num_steps, y.shape[:-1], device=y.device)
         if noise is None:
@@ -339,6 +344,7 @@ class DiffusionCritic(TensorDictModuleBase):
         location_y: torch.Tensor | None = None,
         clip: float | None = None,
         anchor: torch.Tensor | None = None,
+        side: str = "both",
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The normalised target around the location, twice: the location regression's error ``location_y - m(s, a)``
         (``location_y`` defaults to ``y``), and the variable eq. 10 noises, ``u = y - m(s, a)`` (with
@@ -348,7 +354,11 @@ class DiffusionCritic(TensorDictModuleBase):
         location, m + clamp(y - m, -b, b) with m detached: DSAC-T's bounded TD error with a fixed bound. The clamp is
         taken here, in the normalised space (b / scale), so that it costs no second pass of the location net.
         ``anchor`` (normalised, broadcast against ``y``) replaces m as the clip's centre: ``VDRLLoss(target_clip_centre=
-        "chain")``'s estimate of the critic's own mean, which needs no location head."""
+        "chain")``'s estimate of the critic's own mean, which needs no location head. ``side`` (``VDRLLoss(
+        target_clip_side=)``): ``"both"`` clamps to [centre - b, centre + b], ``"above"`` only from above (min(y,
+        centre + b): a windfall is bounded, a loss priced in full), ``"below"`` only from below."""
+        if side not in CLIP_SIDES:
+            raise ValueError(f"Unknown clip side {side!r}; allowed are {CLIP_SIDES}.")
         if anchor is not None and clip is None:
             raise ValueError("a clip anchor was given without target_clip: there is no clip to centre.")
         if clip is not None:
@@ -357,8 +367,9 @@ class DiffusionCritic(TensorDictModuleBase):
                                  "target is clipped around m(s, a) or the anchor.")
             bound = clip / self.normalizer.scale
             anchor = location.detach() if anchor is None else anchor
-            y = anchor + (y - anchor).clamp(-bound, bound)
-            location_y = None if location_y is None else anchor + (location_y - anchor).clamp(-bound, bound)
+            low, high = -bound if side != "above" else None, bound if side != "below" else None
+            y = anchor + (y - anchor).clamp(low, high)
+            location_y = None if location_y is None else anchor + (location_y - anchor).clamp(low, high)
         if location is None:
             return y, y
         u = y - location  # the chain's variable is u = y - m(s, a)

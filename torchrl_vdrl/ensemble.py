@@ -216,6 +216,7 @@ def ensemble_denoising_loss(
     location_target: torch.Tensor | None = None,
     target_clip: float | None = None,
     clip_anchor: torch.Tensor | None = None,
+    target_clip_side: str = "both",
     t: torch.Tensor | None = None,
     noise: torch.Tensor | None = None,
     reference: bool = False,
@@ -227,7 +228,7 @@ def ensemble_denoising_loss(
     ``per_member_targets=True``, ``[N, *batch, 1]``; ``location_target``, shaped alike, is what the location
     regression fits instead of ``target_return`` (``None``: ``target_return``); ``target_clip`` bounds both around each
     member's own location, or around ``clip_anchor`` (raw returns, ``[N, *batch, 1]``: one per member) when it is given
-    (:meth:`DiffusionCritic.centre`). ``t`` (``[N, *batch]``) and ``noise``
+    (:meth:`DiffusionCritic.centre`), on ``target_clip_side``. ``t`` (``[N, *batch]``) and ``noise``
     (``[N, *batch, 1]``) are drawn when ``None``. The normaliser is left untouched: update it once,
     outside, with :meth:`ReturnNormalizer.update_`. ``randomness``: as for :func:`ensemble_sample`.
     """
@@ -248,6 +249,7 @@ def ensemble_denoising_loss(
                 return critic.denoising_loss(
                     observation, action, member_target, update_normalizer=False, t=member_t, noise=member_noise,
                     location_target=member_location_target, target_clip=target_clip, clip_anchor=member_anchor,
+                    target_clip_side=target_clip_side,
                 )
 
         in_dims = (0, 0, None if location_target is None else 0, None if clip_anchor is None else 0, 0, 0)
@@ -268,7 +270,8 @@ def ensemble_denoising_loss(
     if clip_anchor is not None:
         anchor = critic.normalizer.normalize(clip_anchor.detach()).reshape(n, 1, -1, 1)
     # u = y - m(s, a), see critic.py; the location regression fits location_y (y when None)
-    error, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action), location_y, target_clip, anchor)
+    error, chain_u = critic.centre(y, stacked.location(flat_observation, flat_action), location_y, target_clip, anchor,
+                                   target_clip_side)
     flat_t = t.reshape(n, 1, -1, 1)
     flat_noise = noise.reshape(n, 1, -1, 1)
     x_t = critic.schedule.q_sample(chain_u, flat_t, flat_noise)

@@ -213,6 +213,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         actor_value=algo.get("actor_value", "samples"),  # absent from runs saved before the key existed
         target_clip=algo.get("target_clip"),
         target_clip_centre=algo.get("target_clip_centre", "location"),  # absent from runs saved before the key existed
+        target_clip_side=algo.get("target_clip_side", "both"),  # absent from runs saved before the key existed
         location_target=cfg.diffusion.get("location_target", "sampled"),  # absent from runs saved before the key
         entropy=algo.entropy,
         alpha_init=algo.alpha_init,

@@ -17,7 +17,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
 from ._checks import check_count
-from .critic import DiffusionCritic
+from .critic import CLIP_SIDES, DiffusionCritic
 from .denoiser import has_location_head
 from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_location, ensemble_sample
 from .policy import check_entropy_actor, sample_action
@@ -137,6 +137,10 @@ class VDRLLoss(LossModule):
             mean (the chain keeps the symmetry), so the clip bounds the target around the critic's *own* mean estimate
             whatever the location learned: the Huber fixed point of a Huber-loss critic, with no location regression
             needed (a noisy draw as the centre would not do: the law would reproduce its own spread). Needs ``target_clip``.
+        target_clip_side: which targets ``target_clip`` moves: ``"both"`` (as above), ``"above"`` (ours: only those more
+            than b above the centre, min(y, centre + b): a windfall pulls as one of b, a loss is fitted in full, a
+            one-sided Huber loss and so a pessimist about rare gains) or ``"below"`` (only those more than b below: an
+            optimist about rare losses). Needs ``target_clip``.
         entropy: whether to add SAC's entropy term with automatic temperature (see above); needs an actor
             with a distribution (``get_dist``), else ``ValueError``.
         alpha_init: initial temperature.
@@ -226,6 +230,7 @@ class VDRLLoss(LossModule):
         actor_value: str = "samples",
         target_clip: float | None = None,
         target_clip_centre: str = "location",
+        target_clip_side: str = "both",
         entropy: bool = True,
         alpha_init: float = 1.0,
         target_entropy: float | str = "auto",
@@ -267,8 +272,13 @@ class VDRLLoss(LossModule):
             raise ValueError(f"Unknown target_clip_centre {target_clip_centre!r}; allowed are {CLIP_CENTRES}.")
         if target_clip_centre != "location" and target_clip is None:
             raise ValueError(f"target_clip_centre={target_clip_centre!r} needs target_clip: there is no clip to centre.")
+        if target_clip_side not in CLIP_SIDES:
+            raise ValueError(f"Unknown target_clip_side {target_clip_side!r}; allowed are {CLIP_SIDES}.")
+        if target_clip_side != "both" and target_clip is None:
+            raise ValueError(f"target_clip_side={target_clip_side!r} needs target_clip: there is no clip to side.")
         self.target_clip = None if target_clip is None else float(target_clip)
         self.target_clip_centre = target_clip_centre
+        self.target_clip_side = target_clip_side
         if location_target not in LOCATION_TARGETS:
             raise ValueError(f"Unknown location_target {location_target!r}; allowed are {LOCATION_TARGETS}.")
         if location_target == "expected" and not critics[0].location_regression:
@@ -527,7 +537,7 @@ class VDRLLoss(LossModule):
         loss = ensemble_denoising_loss(
             self.critic, self.value_network_params, *scored_inputs, target, per_member_targets=independent,
             location_target=location_target, target_clip=self.target_clip, clip_anchor=clip_anchor,
-            randomness=self.vmap_randomness,
+            target_clip_side=self.target_clip_side, randomness=self.vmap_randomness,
         ).sum(0)
         if draws > 1:
             # The M-sample estimate of eq. 10's expectation over the target, per transition.

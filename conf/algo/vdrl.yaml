@@ -11,6 +11,7 @@ actor_critics: online  # ours (SAC, DSAC-T): eq. 13 differentiates the critics (
 target_policy: target  # paper (Algorithm 1): a' in eq. 11 from the Polyak target policy (online: the current one)
 target_clip: null      # ours (DSAC-T's bounded TD error, a fixed bound): eq. 10 fits y clipped to m_i(s, a) +- this, raw return units
 target_clip_centre: location  # ours: the clip's centre, m_i(s, a) (location) or critic i's noiseless reverse chain (chain)
+target_clip_side: both  # ours: targets clipped on both sides, or only above the centre (above: windfalls) or below (below)
 entropy: true          # ours (DSAC-T): SAC entropy term, automatic temperature, target entropy -|A|
 alpha_init: 1.0        # ours
 policy_delay: 1        # paper (Algorithm 1): actor, temperature and targets every critic update; DSAC-T uses 2
