@@ -71,6 +71,9 @@ VARIANTS = {
     # the same clip at b = 1 centred on each critic's noiseless reverse chain, its own mean estimate: no location regression
     "clipped_chain": {"loss": {"target_clip": 1.0, "target_clip_centre": "chain"}},
     "clipped_chain_b3": {"loss": {"target_clip": 3.0, "target_clip_centre": "chain"}},
+    # and bounded from above only (target_clip_side="above"): windfalls clipped, losses fitted in full
+    "clipped_chain_above": {"loss": {"target_clip": 1.0, "target_clip_centre": "chain", "target_clip_side": "above"}},
+    "clipped_chain_above_b3": {"loss": {"target_clip": 3.0, "target_clip_centre": "chain", "target_clip_side": "above"}},
     "targets8": {"loss": {"targets_per_transition": 8}},  # 8 eq. 11 targets per transition, each an eq. 10 term
     "target_samples8": {"loss": {"target_samples": 8}},  # each target critic's draw the mean of 8 (leaves eq. 11)
     "location_init": {"denoiser": {"location_init": "default"}},  # m(s, a)'s output layer at PyTorch's init, not zero
