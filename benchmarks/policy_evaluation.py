@@ -91,6 +91,8 @@ VARIANTS = {
                          "loss": {"location_target": "expected"}},
     # the same with Var[x_0 | x_t] from the residual's slope in x_t (Tweedie's formula): no parameter, no loss term
     "tweedie_variance": {"critic": {"reverse_variance": "tweedie"}},
+    "ddim": {"critic": {"reverse_variance": "ddim"}},  # DDIM's deterministic reverse step (eta = 0) on the same denoiser
+    "steps20": {"critic": {"steps": 20}},  # T = 20 diffusion steps (the paper's sec. 5.4 ablation), not 10
     "expected_tweedie": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "tweedie"},
                          "loss": {"location_target": "expected"}},
 }

@@ -37,7 +37,7 @@ network:
 diffusion:
   steps: 10                    # paper: T
   schedule: cosine             # paper: cosine (linear and vp for the Figure 2 ablation)
-  reverse_variance: posterior  # ours (DDPM, Diffusion-QL): sigma_t^2 = beta-tilde_t; beta, learned, tweedie (README)
+  reverse_variance: posterior  # ours (DDPM, Diffusion-QL): sigma_t^2 = beta-tilde_t; beta, learned, tweedie, ddim (README)
   time_embed_dim: 16           # ours (Diffusion-QL)
   location_head: true          # ours: the denoiser is centred on a learned location m(s, a)
   location_init: zero          # ours: m(s, a)'s output layer at zero (or default: PyTorch's init)

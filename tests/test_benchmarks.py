@@ -57,3 +57,20 @@ def test_profile_figures_compare_the_critics_action_profile_with_the_truths():
     flipped = critic_quality.profile_figures(estimate.flip(1), truth)  # the profile reversed in a: ranked wrong
     assert flipped["rank_corr"] == pytest.approx(-1.0, abs=1e-6) and flipped["greedy_regret"] == pytest.approx(2.0)
     assert flipped["end_sign"] == 0.0 and flipped["range"] == pytest.approx(4.0)
+
+
+def test_sampler_error_reference_row_is_exact_and_the_default_under_disperses():
+    # The benchmark's "exact adaptive" row is the control that makes its other rows the sampler's error: with the
+    # exact Var[x_0 | x_t] the chain reproduces a narrow Gaussian law; DDPM's beta-tilde steps keep ~0.6 of its width.
+    from torchrl_vdrl import NoiseSchedule
+
+    bench = load_benchmark("sampler_error")
+    gaussian = lambda x, ab: bench._gaussian_moments(x, ab, 0.17)  # noqa: E731
+    exact = bench.run_chain(NoiseSchedule(10, reverse_variance="tweedie"), gaussian, 40_000, adaptive=True)
+    default = bench.run_chain(NoiseSchedule(10), gaussian, 40_000, adaptive=False)
+    assert abs(exact.std().item() / 0.17 - 1) < 0.02 and abs(exact.mean().item()) < 0.005
+    assert 0.55 < default.std().item() / 0.17 < 0.67
+    mean, variance = bench._atom_moments(torch.tensor([-50.0, 50.0], dtype=torch.float64), torch.tensor(1.0 - 1e-9,
+                                         dtype=torch.float64), 1.0)  # x_t far beyond each atom: x_0 is that atom
+    torch.testing.assert_close(mean, torch.tensor([-0.9, 0.1], dtype=torch.float64))
+    assert variance.abs().max() < 1e-9

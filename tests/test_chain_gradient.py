@@ -15,11 +15,11 @@ from .conftest import make_batch, make_tanh_actor
 HAND_NODE = "_ChainWithConditionGradientBackward"
 
 
-def _ensemble(location_head=True, activation=nn.Mish, clip=1.0):
+def _ensemble(location_head=True, activation=nn.Mish, clip=1.0, reverse_variance="posterior"):
     """Two members with non-zero output layers; a small clip, so that the clamp is active in some elements."""
     critic = DiffusionCritic(
-        DenoisingMLP(3, 2, (16, 16), activation=activation, location_head=location_head), NoiseSchedule(5),
-        clip_denoised=clip,
+        DenoisingMLP(3, 2, (16, 16), activation=activation, location_head=location_head),
+        NoiseSchedule(5, reverse_variance=reverse_variance), clip_denoised=clip,
     )
     members = [DenoisingMLP(3, 2, (16, 16), activation=activation, location_head=location_head) for _ in range(2)]
     for member in members:
@@ -72,6 +72,29 @@ def test_hand_backward_equals_autograd_and_vmap(num_samples, location_head, targ
         assert g_fast.abs().sum() > 0
         torch.testing.assert_close(g_fast, g_slow, rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("reverse_variance", ["beta", "ddim"])
+def test_hand_backward_follows_the_schedules_step(reverse_variance):
+    """The hand backward reads each step's coefficients from the schedule: beta's noise and DDIM's mean (its step
+    coefficients differ from the posterior's) give autograd's gradients, and DDIM's chain ignores the step noise."""
+    critic, params = _ensemble(reverse_variance=reverse_variance)
+    obs, act = torch.randn(6, 3), torch.rand(6, 2) * 2 - 1
+    noise = torch.randn(2, critic.num_steps, 2, 6, 1)
+    fast, fast_grads, fast_graph = _sample_and_grad(critic, params, obs, act, noise, False)
+    with autograd_reverse_chain():
+        slow, slow_grads, _ = _sample_and_grad(critic, params, obs, act, noise, False)
+    assert HAND_NODE in fast_graph
+    torch.testing.assert_close(fast, slow, rtol=1e-6, atol=0)
+    for g_fast, g_slow in zip(fast_grads, slow_grads):
+        torch.testing.assert_close(g_fast, g_slow, rtol=1e-4, atol=1e-5)
+    posterior, _ = _ensemble(reverse_variance="posterior")
+    posterior_out = ensemble_sample(posterior, params, obs, act, 2, noise=noise)
+    assert (fast - posterior_out).abs().max() > 1e-3  # the step is not the posterior's
+    other_steps = torch.cat([noise[:, :1], torch.randn_like(noise[:, 1:])], 1)  # the same x_T, new step noise
+    plain = ensemble_sample(critic, params, obs, act, 2, noise=noise)
+    moved = (ensemble_sample(critic, params, obs, act, 2, noise=other_steps) - plain).abs().max()
+    assert (moved == 0) == (reverse_variance == "ddim")
 
 
 def test_clipping_is_active_and_its_gradient_follows_the_clamp():

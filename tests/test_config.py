@@ -210,6 +210,13 @@ def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
     assert critic.denoiser.learned_variance and critic.denoiser.body[-1].out_features == 2
 
 
+def test_ddim_reverse_variance_reaches_the_critics_schedule():
+    loss = _built_loss("env=InvertedPendulum", "diffusion.reverse_variance=ddim")
+    schedule = loss.critic.schedule
+    assert schedule.reverse_variance == "ddim" and loss.critic.noise_draws == 10
+    assert all(step[4] == 0.0 for step in schedule.reverse_coefficients)  # no step noise
+
+
 @pytest.mark.parametrize("loss_function", ["smooth_l1", "l2"])
 def test_sac_critic_loss_function_reaches_torchrls_sacloss(loss_function):
     assert _built_loss("algo=sac", "env=InvertedPendulum", f"algo.loss_function={loss_function}").loss_function == loss_function

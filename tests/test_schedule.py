@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from torchrl_vdrl import NoiseSchedule
+from torchrl_vdrl.schedule import _betas
 
 
 def test_linear_betas_are_evenly_spaced():
@@ -73,7 +74,7 @@ def test_reverse_variance_is_beta_tilde_or_beta(kind):
         assert math.isclose(beta.reverse_coefficients[t][4], expected_beta, rel_tol=1e-5, abs_tol=1e-7)
         assert posterior.reverse_coefficients[t][:4] == beta.reverse_coefficients[t][:4]  # the mean is the same
     assert beta.reverse_coefficients[1][4] > posterior.reverse_coefficients[1][4]
-    with pytest.raises(ValueError, match="reverse_variance 'tilde'.*posterior.*beta"):
+    with pytest.raises(ValueError, match="reverse_variance 'tilde'.*posterior.*beta.*ddim"):
         NoiseSchedule(10, reverse_variance="tilde")
 
 
@@ -95,6 +96,43 @@ def test_adaptive_reverse_variance_is_beta_tilde_plus_the_x0_uncertainty(kind):
         torch.testing.assert_close(prior, 1 - schedule.alphas_cumprod[t : t + 1], rtol=1e-5, atol=1e-7)
         sigma2 = beta_tilde + coef1**2 * prior.double()
         torch.testing.assert_close(sigma2, schedule.betas[t : t + 1].double(), rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("kind", ["linear", "cosine", "vp"])
+def test_ddim_step_moves_x0_to_the_previous_noise_level_along_the_implied_noise(kind):
+    schedule = NoiseSchedule(10, kind, reverse_variance="ddim")
+    assert schedule.noise_draws == 10 and not schedule.adaptive_variance
+    x0, x_t = torch.randn(6, dtype=torch.float64), torch.randn(6, dtype=torch.float64)
+    alphas_cumprod = torch.cumprod(1 - _betas(10, kind), 0)  # float64: 1 - ab_t of the linear kind's first steps is 1e-4
+    for t in range(10):
+        ab, ab_prev = alphas_cumprod[t], (alphas_cumprod[t - 1] if t else torch.tensor(1.0, dtype=torch.float64))
+        eps = (x_t - ab.sqrt() * x0) / (1 - ab).sqrt()
+        expected = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
+        step = schedule.posterior_step(x0, x_t, t, torch.randn(6, dtype=torch.float64))  # the noise is not used
+        torch.testing.assert_close(step, expected, rtol=1e-5, atol=1e-6)
+        assert schedule.reverse_coefficients[t][4] == 0.0
+    torch.testing.assert_close(schedule.posterior_step(x0, x_t, 0, None), x0, rtol=1e-6, atol=1e-7)  # the last step
+
+
+def _exact_chain(schedule: NoiseSchedule, atoms: torch.Tensor, probs: torch.Tensor, n: int = 100_000) -> torch.Tensor:
+    """The reverse chain with the exact denoiser of a law of point masses: x-hat_0 = E[x_0 | x_t]."""
+    generator = torch.Generator().manual_seed(0)
+    x = torch.randn(n, dtype=torch.float64, generator=generator)
+    ab = schedule.alphas_cumprod.double()
+    for t in reversed(range(schedule.num_steps)):
+        weights = (probs.log() - (x[:, None] - ab[t].sqrt() * atoms) ** 2 / (2 * (1 - ab[t]))).softmax(-1)
+        x = schedule.posterior_step((weights * atoms).sum(-1), x, t, torch.randn(n, dtype=torch.float64, generator=generator))
+    return x
+
+
+def test_ddim_misplaces_a_rare_atoms_mean_less_than_beta_tilde_steps_with_an_exact_denoiser():
+    # A 10% atom one normaliser unit below a 90% one (mean 0): even with the exact denoiser the T = 10 chain of
+    # beta-tilde steps keeps too little of the rare atom and runs high; DDIM's deterministic step less than half as much.
+    atoms, probs = torch.tensor([0.1, -0.9], dtype=torch.float64), torch.tensor([0.9, 0.1], dtype=torch.float64)
+    posterior = _exact_chain(NoiseSchedule(10), atoms, probs)
+    ddim = _exact_chain(NoiseSchedule(10, reverse_variance="ddim"), atoms, probs)
+    assert posterior.mean() > 0.025 and (posterior < -0.4).double().mean() < 0.075
+    assert 0 < ddim.mean() < 0.5 * posterior.mean() and (ddim < -0.4).double().mean() > 0.08
 
 
 def test_tweedie_x0_variance_reads_the_variance_from_the_residuals_slope():

@@ -22,8 +22,9 @@ from ._checks import check_count
 SCHEDULE_KINDS = ("linear", "cosine", "vp")
 # sigma_t^2 of the reverse step: DDPM's two choices, the posterior's beta-tilde_t (its lower bound) or beta_t (its upper),
 # or beta-tilde_t plus coef1_t^2 Var[x_0 | x_t] (posterior_step), with Var[x_0 | x_t] learned by a second denoiser output
-# ("learned", Bao et al., 2022) or read from the denoiser's slope in x_t ("tweedie", Tweedie's second-order formula)
-REVERSE_VARIANCES = ("posterior", "beta", "learned", "tweedie")
+# ("learned", Bao et al., 2022) or read from the denoiser's slope in x_t ("tweedie", Tweedie's second-order formula),
+# or none at all: DDIM's deterministic step ("ddim", eta = 0), whose mean keeps the forward marginals without noise
+REVERSE_VARIANCES = ("posterior", "beta", "learned", "tweedie", "ddim")
 
 
 def _betas(num_steps: int, kind: str) -> torch.Tensor:
@@ -54,7 +55,11 @@ class NoiseSchedule(nn.Module):
     too (``noise_draws`` = T + 1). ``"learned"``: v_t is a second denoiser output (``DenoisingMLP(learned_variance=
     True)``) fitted to the squared x_0 error, the optimal Gaussian step of Bao et al. (2022, "Estimating the optimal
     covariance with imperfect mean"), which counts the fit's own error as width; ``"tweedie"``: v_t from the slope of
-    the noise prediction in x_t (:meth:`tweedie_x0_variance`), no parameter and no loss term.
+    the noise prediction in x_t (:meth:`tweedie_x0_variance`), no parameter and no loss term. ``"ddim"`` (ours, an
+    ablation): DDIM's deterministic step (Song et al., 2021, eta = 0) for the same eq. 10 denoiser, x_{t-1} =
+    sqrt(ab_{t-1}) x-hat_0 + sqrt(1 - ab_{t-1}) eps-hat with eps-hat the noise implied by (x_t, x-hat_0): the chain's
+    only randomness is x_T. With an exact denoiser at T = 10 it misplaces the mean of a skewed law (a 10% atom) by
+    less than half as much as beta-tilde steps do (see ``docs/policy_evaluation.md``).
 
     Every coefficient is a float32 buffer of shape ``[num_steps]``, computed once in float64:
 
@@ -120,23 +125,33 @@ class NoiseSchedule(nn.Module):
         self.register_buffer("log_one_minus_alphas_cumprod", (1 - alphas_cumprod).log().float(), persistent=False)
         # The reverse chain runs a Python loop over t: plain floats, computed once in float64, spare it
         # a tensor indexing and a broadcast per coefficient and step (and are constants to torch.compile).
+        # (sqrt(ab_t), sqrt((1 - ab_t) / ab_t), the step's coefficients of x_0 and of x_t, sigma_t)
         self.reverse_coefficients: list[tuple[float, float, float, float, float]] = [
             (
                 alphas_cumprod[t].sqrt().item(),
                 ((1 - alphas_cumprod[t]) / alphas_cumprod[t]).sqrt().item(),
-                coefficients["posterior_mean_coef1"][t].item(),
-                coefficients["posterior_mean_coef2"][t].item(),
+                *self._step_mean_coefficients(coefficients, t),
                 self._reverse_std(coefficients, t),
             )
             for t in range(num_steps)
         ]
         self.reverse_variances: list[float] = posterior_variance.tolist()  # beta-tilde_t, the learned variance's floor
 
+    def _step_mean_coefficients(self, coefficients: dict[str, torch.Tensor], t: int) -> tuple[float, float]:
+        """The reverse step's mean as c_0 x-hat_0 + c_t x_t: the posterior's (eq. 4), or DDIM's (eta = 0), which puts
+        x-hat_0 at the noise level of step t - 1 along the noise eps-hat = (x_t - sqrt(ab_t) x-hat_0) / sqrt(1 - ab_t)
+        it implies (the last step, ab_{t-1} = 1, returns x-hat_0 in both)."""
+        if self.reverse_variance != "ddim":
+            return coefficients["posterior_mean_coef1"][t].item(), coefficients["posterior_mean_coef2"][t].item()
+        ab, ab_prev = coefficients["alphas_cumprod"][t], coefficients["alphas_cumprod_prev"][t]
+        along_noise = ((1 - ab_prev) / (1 - ab)).sqrt()
+        return (ab_prev.sqrt() - ab.sqrt() * along_noise).item(), along_noise.item()
+
     def _reverse_std(self, coefficients: dict[str, torch.Tensor], t: int) -> float:
         """sigma_t of reverse step t (none at the last, t = 0). DDPM (Ho et al., sec. 3.2) allows beta-tilde_t, exact for a
         point x_0, or beta_t, exact for x_0 ~ N(0, 1): with a model fitted imperfectly and T = 10 steps the first
         under-disperses (on a return law of 0.17 normaliser units, 0.65 of its width fitted offline; see the README)."""
-        if t == 0:
+        if t == 0 or self.reverse_variance == "ddim":
             return 0.0
         if self.reverse_variance == "beta":
             return coefficients["betas"][t].sqrt().item()
@@ -175,7 +190,7 @@ class NoiseSchedule(nn.Module):
         x0_variance: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """One reverse step (eq. 4): a draw of x_{t-1} ~ q(x_{t-1} | x_t, x_0); without ``x0_variance`` the last step adds
-        no noise.
+        no noise (with ``reverse_variance="ddim"`` no step does: DDIM's mean, see :meth:`_step_mean_coefficients`).
 
         With ``x0_variance`` (an adaptive ``reverse_variance``; v = Var[x_0 | x_t], broadcast against ``x0``) the step
         draws from the Gaussian with the mean and variance of x_{t-1} given x_t: x_{t-1} given (x_t, x_0) is
@@ -188,7 +203,7 @@ class NoiseSchedule(nn.Module):
             # clamp_min: a zero variance at the last step would make the square root's gradient infinite
             std = (x0_variance * coef1**2 + self.reverse_variances[t]).clamp_min(1e-12).sqrt()
             return mean.addcmul_(std, noise)
-        return mean if t == 0 else mean.add_(noise, alpha=sigma)
+        return mean if sigma == 0.0 else mean.add_(noise, alpha=sigma)
 
     def extra_repr(self) -> str:
         return f"num_steps={self.num_steps}, kind={self.kind!r}, reverse_variance={self.reverse_variance!r}"
