@@ -59,7 +59,8 @@ class NoiseSchedule(nn.Module):
     ablation): DDIM's deterministic step (Song et al., 2021, eta = 0) for the same eq. 10 denoiser, x_{t-1} =
     sqrt(ab_{t-1}) x-hat_0 + sqrt(1 - ab_{t-1}) eps-hat with eps-hat the noise implied by (x_t, x-hat_0): the chain's
     only randomness is x_T. With an exact denoiser at T = 10 it misplaces the mean of a skewed law (a 10% atom) by
-    less than half as much as beta-tilde steps do (see ``docs/policy_evaluation.md``).
+    less than half as much as beta-tilde steps do, but trained through eq. 11 it is a pessimist (the min of two critics'
+    deterministic maps of one x_T: 11-22% low on the known-Q chains; see ``docs/policy_evaluation.md``).
 
     Every coefficient is a float32 buffer of shape ``[num_steps]``, computed once in float64:
 
