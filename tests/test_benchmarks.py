@@ -74,3 +74,16 @@ def test_sampler_error_reference_row_is_exact_and_the_default_under_disperses():
                                          dtype=torch.float64), 1.0)  # x_t far beyond each atom: x_0 is that atom
     torch.testing.assert_close(mean, torch.tensor([-0.9, 0.1], dtype=torch.float64))
     assert variance.abs().max() < 1e-9
+
+
+def test_ddim_misplaces_a_rare_atoms_mean_less_than_beta_tilde_steps_with_an_exact_denoiser():
+    # A 10% atom one normaliser unit below a 90% one (mean 0): even with the exact denoiser the T = 10 chain of
+    # beta-tilde steps keeps too little of the rare atom and runs high; DDIM's deterministic step less than half as much.
+    from torchrl_vdrl import NoiseSchedule
+
+    bench = load_benchmark("sampler_error")
+    atoms = lambda x, ab: bench._atom_moments(x, ab, 1.0)  # noqa: E731  (atoms at +0.1 and -0.9)
+    posterior = bench.run_chain(NoiseSchedule(10), atoms, 100_000, adaptive=False)
+    ddim = bench.run_chain(NoiseSchedule(10, reverse_variance="ddim"), atoms, 100_000, adaptive=False)
+    assert posterior.mean() > 0.025 and (posterior < -0.4).double().mean() < 0.075
+    assert 0 < ddim.mean() < 0.5 * posterior.mean() and (ddim < -0.4).double().mean() > 0.08

@@ -114,27 +114,6 @@ def test_ddim_step_moves_x0_to_the_previous_noise_level_along_the_implied_noise(
     torch.testing.assert_close(schedule.posterior_step(x0, x_t, 0, None), x0, rtol=1e-6, atol=1e-7)  # the last step
 
 
-def _exact_chain(schedule: NoiseSchedule, atoms: torch.Tensor, probs: torch.Tensor, n: int = 100_000) -> torch.Tensor:
-    """The reverse chain with the exact denoiser of a law of point masses: x-hat_0 = E[x_0 | x_t]."""
-    generator = torch.Generator().manual_seed(0)
-    x = torch.randn(n, dtype=torch.float64, generator=generator)
-    ab = schedule.alphas_cumprod.double()
-    for t in reversed(range(schedule.num_steps)):
-        weights = (probs.log() - (x[:, None] - ab[t].sqrt() * atoms) ** 2 / (2 * (1 - ab[t]))).softmax(-1)
-        x = schedule.posterior_step((weights * atoms).sum(-1), x, t, torch.randn(n, dtype=torch.float64, generator=generator))
-    return x
-
-
-def test_ddim_misplaces_a_rare_atoms_mean_less_than_beta_tilde_steps_with_an_exact_denoiser():
-    # A 10% atom one normaliser unit below a 90% one (mean 0): even with the exact denoiser the T = 10 chain of
-    # beta-tilde steps keeps too little of the rare atom and runs high; DDIM's deterministic step less than half as much.
-    atoms, probs = torch.tensor([0.1, -0.9], dtype=torch.float64), torch.tensor([0.9, 0.1], dtype=torch.float64)
-    posterior = _exact_chain(NoiseSchedule(10), atoms, probs)
-    ddim = _exact_chain(NoiseSchedule(10, reverse_variance="ddim"), atoms, probs)
-    assert posterior.mean() > 0.025 and (posterior < -0.4).double().mean() < 0.075
-    assert 0 < ddim.mean() < 0.5 * posterior.mean() and (ddim < -0.4).double().mean() > 0.08
-
-
 def test_tweedie_x0_variance_reads_the_variance_from_the_residuals_slope():
     schedule = NoiseSchedule(10, reverse_variance="tweedie")
     assert schedule.noise_draws == 11 and schedule.adaptive_variance and not schedule.learned_variance
