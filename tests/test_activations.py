@@ -45,3 +45,24 @@ def test_value_and_derivative_match_autograd_of_f_mish():
     (grad,) = torch.autograd.grad(reference.sum(), x)
     torch.testing.assert_close(value, reference.detach(), rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(derivative, grad, rtol=1e-5, atol=1e-6)
+
+
+def test_inside_torch_compile_mish_is_the_one_exponential_formula_with_f_mishs_values_and_gradients():
+    """A compiled update fuses the formula's plain ops into its own kernels (``F.mish``'s lowering, three
+    transcendentals, made a compiled VDRL update 2x slower on a CPU): the traced graph holds one exponential and no
+    ``F.mish``, and gives ``F.mish``'s values and gradients, past the clamp at x = 20 too."""
+    called = []
+
+    def backend(graph_module, example_inputs):
+        called.extend(node.target for node in graph_module.graph.nodes if node.op == "call_function")
+        return graph_module.forward
+
+    x = torch.linspace(-30, 30, 601)
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    y = torch.compile(Mish(), backend=backend, fullgraph=True)(a)
+    assert F.mish not in called and called.count(torch.exp) == 1, called
+    torch.testing.assert_close(y, F.mish(b), rtol=1e-6, atol=1e-6)
+    g = torch.randn_like(x)
+    (y * g).sum().backward()
+    (F.mish(b) * g).sum().backward()
+    torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)

@@ -14,8 +14,9 @@ Forward and backward are each one ``torch.compile``d elementwise kernel (fwd + b
 same tensor), compiled on first use; without a gradient (the target's chain) a forward-only kernel writes
 the value alone, and ``mish_and_derivative`` returns value and derivative for the reverse chain's backward
 written by hand (``chain_gradient.py``); where compilation is unavailable they run as eager tensor ops
-(0.3 ms). Inside ``torch.vmap`` and inside a whole-graph ``torch.compile`` the reference ``F.mish`` is
-used: there the surrounding transform handles it.
+(0.3 ms). Inside a whole-graph ``torch.compile`` the same formula runs as plain tensor ops, which the compiler
+fuses into its own kernels and differentiates (``F.mish`` there lowers to three transcendentals: a compiled VDRL
+update ran 2x slower with it on a CPU, issue #12); inside ``torch.vmap`` the reference ``F.mish`` is used.
 """
 from __future__ import annotations
 
@@ -93,6 +94,8 @@ def _transformed() -> bool:
 
 def mish(x: torch.Tensor) -> torch.Tensor:
     """x * tanh(softplus(x)), forward and backward each one fused kernel."""
+    if torch.compiler.is_compiling():
+        return _value(x)  # the one-exponential formula, fused by the compiler (module docstring)
     if _transformed():
         return F.mish(x)
     if not (torch.is_grad_enabled() and x.requires_grad):
