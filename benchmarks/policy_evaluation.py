@@ -93,6 +93,7 @@ VARIANTS = {
     "tweedie_variance": {"critic": {"reverse_variance": "tweedie"}},
     "ddim": {"critic": {"reverse_variance": "ddim"}},  # DDIM's deterministic reverse step (eta = 0) on the same denoiser
     "steps20": {"critic": {"steps": 20}},  # T = 20 diffusion steps (the paper's sec. 5.4 ablation), not 10
+    "prior01": {"critic": {"prior_std": 0.1}},  # an untrained critic samples N(0, 0.1^2) around m(s, a), not N(0, 1)
     "expected_tweedie": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "tweedie"},
                          "loss": {"location_target": "expected"}},
 }

@@ -46,6 +46,7 @@ diffusion:
   noise_loss: l2               # paper: eq. 10's squared noise error (smooth_l1: its Huber version, an ablation)
   location_loss: l2            # ours: the location regression's squared error (smooth_l1: SAC's Huber, raw units)
   location_target: sampled     # ours: the location regression fits eq. 11's sample (or expected: DSAC-T's mean target)
+  prior_std: 1.0               # ours: the spread of the law an untrained critic samples, in target standard deviations
   clip_denoised: 5.0           # ours: clamp of the predicted x_0, in target standard deviations
   normalize_returns: true      # ours: diffuse (Z - running mean) / running std of the targets
   normalizer_momentum: 0.01    # ours

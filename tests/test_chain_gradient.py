@@ -15,11 +15,11 @@ from .conftest import make_batch, make_tanh_actor
 HAND_NODE = "_ChainWithConditionGradientBackward"
 
 
-def _ensemble(location_head=True, activation=nn.Mish, clip=1.0, reverse_variance="posterior"):
+def _ensemble(location_head=True, activation=nn.Mish, clip=1.0, reverse_variance="posterior", prior_std=1.0):
     """Two members with non-zero output layers; a small clip, so that the clamp is active in some elements."""
     critic = DiffusionCritic(
         DenoisingMLP(3, 2, (16, 16), activation=activation, location_head=location_head),
-        NoiseSchedule(5, reverse_variance=reverse_variance), clip_denoised=clip,
+        NoiseSchedule(5, reverse_variance=reverse_variance), clip_denoised=clip, prior_std=prior_std,
     )
     members = [DenoisingMLP(3, 2, (16, 16), activation=activation, location_head=location_head) for _ in range(2)]
     for member in members:
@@ -95,6 +95,23 @@ def test_hand_backward_follows_the_schedules_step(reverse_variance):
     plain = ensemble_sample(critic, params, obs, act, 2, noise=noise)
     moved = (ensemble_sample(critic, params, obs, act, 2, noise=other_steps) - plain).abs().max()
     assert (moved == 0) == (reverse_variance == "ddim")
+
+
+def test_hand_backward_follows_the_critics_prior():
+    """With prior_std != 1 the weight of x_t in the implied x_0 is the critic's, not the schedule's sqrt(ab_t): the hand
+    backward reads it from the critic and gives autograd's values and gradients, which differ from the default prior's."""
+    critic, params = _ensemble(prior_std=0.3)
+    obs, act = torch.randn(6, 3), torch.rand(6, 2) * 2 - 1
+    noise = torch.randn(2, critic.num_steps, 2, 6, 1)
+    fast, fast_grads, fast_graph = _sample_and_grad(critic, params, obs, act, noise, False)
+    with autograd_reverse_chain():
+        slow, slow_grads, _ = _sample_and_grad(critic, params, obs, act, noise, False)
+    _, default_grads, _ = _sample_and_grad(_ensemble()[0], params, obs, act, noise, False)
+    assert HAND_NODE in fast_graph
+    torch.testing.assert_close(fast, slow, rtol=1e-6, atol=0)
+    for g_fast, g_slow, g_default in zip(fast_grads, slow_grads, default_grads):
+        torch.testing.assert_close(g_fast, g_slow, rtol=1e-4, atol=1e-5)
+        assert (g_fast - g_default).abs().max() > 1e-3
 
 
 def test_clipping_is_active_and_its_gradient_follows_the_clamp():

@@ -53,6 +53,9 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.reverse_variance=tilde", "diffusion.reverse_variance"),
         ("diffusion.noise_loss=huber", "diffusion.noise_loss"),
         ("diffusion.location_loss=huber", "diffusion.location_loss"),
+        ("diffusion.prior_std=0", "diffusion.prior_std"),
+        ("diffusion.prior_std=.inf", "diffusion.prior_std"),
+        ("diffusion.prior_std=-1", "diffusion.prior_std"),
         ("algo.num_value_nets=0", "algo.num_value_nets"),
         ("algo.num_samples=0", "algo.num_samples"),
         ("algo.policy_delay=0", "algo.policy_delay"),
@@ -98,6 +101,12 @@ def test_expected_location_target_without_a_location_regression_is_refused():
     with pytest.raises(ConfigError, match="diffusion.location_target=expected needs diffusion.location_regression > 0"):
         validate_config(config("diffusion.location_target=expected"))
     validate_config(config("diffusion.location_target=expected", "diffusion.location_regression=1.0"))  # accepted
+
+
+def test_a_narrow_prior_with_an_adaptive_reverse_variance_is_refused():
+    with pytest.raises(ConfigError, match="diffusion.prior_std=0.1 needs a constant reverse variance"):
+        validate_config(config("diffusion.prior_std=0.1", "diffusion.reverse_variance=tweedie"))
+    validate_config(config("diffusion.prior_std=0.1", "diffusion.reverse_variance=beta"))  # accepted
 
 
 def test_actor_on_the_location_without_a_location_head_is_refused():

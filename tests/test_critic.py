@@ -35,6 +35,54 @@ def test_untrained_critic_samples_standard_normal_around_running_mean():
     assert 7.0 < z.std().item() < 10.0
 
 
+@pytest.mark.parametrize("prior_std", [0.1, 0.3, 1.0])
+def test_prior_term_is_the_exact_noise_prediction_and_x0_of_gaussian_data(prior_std):
+    """For x_0 ~ N(0, s^2), E[eps | x_t] and E[x_0 | x_t] are linear in x_t: their slopes, regressed on draws of the
+    forward process, are the prior's k_t (the untrained noise prediction) and w_t (the weight of x_t in its x_0)."""
+    critic = DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), prior_std=prior_std)
+    torch.manual_seed(0)
+    ab = critic.schedule.alphas_cumprod
+    x0 = prior_std * torch.randn(1_000_000, 1)
+    eps = torch.randn_like(x0)
+    for t in range(critic.num_steps):
+        x_t = ab[t].sqrt() * x0 + (1 - ab[t]).sqrt() * eps
+        slope_eps = (eps * x_t).sum() / x_t.square().sum()
+        slope_x0 = (x0 * x_t).sum() / x_t.square().sum()
+        assert critic.prior_slope[t].item() == pytest.approx(slope_eps.item(), rel=0.02, abs=4e-3)
+        assert critic.x0_weights[t] == pytest.approx(slope_x0.item(), rel=0.02, abs=4e-3)
+        zero = torch.zeros_like(x_t)  # an untrained residual
+        noise_prediction = critic.noise_prediction(x_t, torch.full((len(x_t), 1), t), zero)
+        torch.testing.assert_close(noise_prediction, critic.prior_slope[t] * x_t)
+
+
+def test_untrained_critic_with_a_narrow_prior_samples_a_narrow_law():
+    """prior_std = s: an untrained critic's samples spread by about s target standard deviations (the 10-step chain
+    under-disperses any Gaussian law: 0.84 of N(0, 1)'s width, ~0.5 of N(0, 0.1^2)'s), centred as the default's."""
+    widths = {}
+    for prior_std in (1.0, 0.3, 0.1):
+        critic = DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), prior_std=prior_std)
+        critic.normalizer.update_(torch.tensor([[90.0], [110.0]]))  # loc 100, scale 10
+        torch.manual_seed(1)
+        z = critic.sample(torch.randn(8000, 3), torch.randn(8000, 2))
+        assert z.mean().item() == pytest.approx(100, abs=0.3)
+        widths[prior_std] = z.std().item() / 10
+    assert 0.75 < widths[1.0] < 0.9
+    assert 0.4 * 0.3 < widths[0.3] < 0.3 and 0.3 * 0.1 < widths[0.1] < 0.1
+    assert widths[0.1] < 0.1 * widths[1.0] < widths[0.3]
+
+
+@pytest.mark.parametrize("prior_std", [0, -1.0, float("nan"), float("inf"), True, "0.1"])
+def test_bad_prior_std_names_the_value(prior_std):
+    with pytest.raises(ValueError, match="prior_std must be a finite number > 0"):
+        DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10), prior_std=prior_std)
+
+
+def test_narrow_prior_needs_a_constant_reverse_variance():
+    with pytest.raises(ValueError, match="prior_std=0.1 needs a reverse variance that is a constant per step, not 'tweedie'"):
+        DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10, reverse_variance="tweedie"), prior_std=0.1)
+    DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10, reverse_variance="beta"), prior_std=0.1)  # accepted
+
+
 def test_location_head_shifts_the_samples_and_centres_the_loss():
     """With m(s, a) = c everywhere, a sample is the location-free chain's sample plus c (normalised units),
     and eq. 10 sees y - c: the same loss as the location-free critic on targets shifted by -c scale."""

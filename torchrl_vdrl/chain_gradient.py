@@ -77,6 +77,7 @@ class _ChainWithConditionGradient(torch.autograd.Function):
         noise: torch.Tensor,  # [T, N, K, B, 1]
         schedule: NoiseSchedule,
         clip: float | None,
+        x0_weights: list[float],  # w_t, the weight of x_t in the implied x_0 (DiffusionCritic.x0_weights)
     ) -> torch.Tensor:
         num_steps, n, k, b, _ = noise.shape
         x_weight = input_weight.view(n, 1, 1, -1)
@@ -92,31 +93,32 @@ class _ChainWithConditionGradient(torch.autograd.Function):
                 h = torch.baddbmm(bias.unsqueeze(-2), h, weight.transpose(-1, -2))
             derivatives.append(step_derivatives)
             # The step of DiffusionCritic.reverse_chain: x_0 from the noise prediction, clip, posterior draw.
-            sqrt_ab, sqrt_ratio = schedule.reverse_coefficients[t][:2]
-            x0 = torch.add(x * sqrt_ab, h.view(n, k, b, 1), alpha=-sqrt_ratio)
+            sqrt_ratio = schedule.reverse_coefficients[t][1]
+            x0 = torch.add(x * x0_weights[t], h.view(n, k, b, 1), alpha=-sqrt_ratio)
             if clip is not None:
                 masks.append((x0 >= -clip) & (x0 <= clip))  # where clamp passes the gradient, as torch's does
                 x0 = x0.clamp(-clip, clip)
             x = schedule.posterior_step(x0, x, t, noise[t])
         ctx.layers, ctx.input_weight, ctx.coefficients = layers, input_weight, schedule.reverse_coefficients
+        ctx.x0_weights = x0_weights
         ctx.derivatives, ctx.masks, ctx.shape = derivatives, masks, (num_steps, n, k, b)
         return x
 
     @staticmethod
     def backward(ctx, grad_output: torch.Tensor):
         if _select_rows and grad_output.device.type == "cpu":
-            return _backward_nonzero_rows(ctx, grad_output), None, None, None, None, None, None
+            return _backward_nonzero_rows(ctx, grad_output), None, None, None, None, None, None, None
         num_steps, n, k, b = ctx.shape
         grad = grad_output  # d L / d x_{t-1}, [N, K, B, 1]
         grad_condition = None
         # The forward ran t = T-1 ... 0 (its list index T-1-t); walk back from t = 0.
         for t in range(num_steps):
             index = num_steps - 1 - t
-            sqrt_ab, sqrt_ratio, coef1, coef2, _ = ctx.coefficients[t]
+            _, sqrt_ratio, coef1, coef2, _ = ctx.coefficients[t]
             grad_x0 = grad * coef1
             if ctx.masks:
                 grad_x0 = grad_x0 * ctx.masks[index]
-            grad_x = torch.add(grad * coef2, grad_x0, alpha=sqrt_ab)
+            grad_x = torch.add(grad * coef2, grad_x0, alpha=ctx.x0_weights[t])
             h = (grad_x0 * -sqrt_ratio).view(n, k * b, 1)  # d L / d residual
             for (weight, _), derivative in zip(reversed(ctx.layers), reversed(ctx.derivatives[index])):
                 # Through the Linear, then the activation; the output layer's single row is an outer product, which
@@ -127,7 +129,7 @@ class _ChainWithConditionGradient(torch.autograd.Function):
             step_condition = h.view(n, k, b, -1).sum(1, keepdim=True)
             grad_condition = step_condition if grad_condition is None else grad_condition.add_(step_condition)
             grad = grad_x
-        return grad_condition, None, None, None, None, None, None
+        return grad_condition, None, None, None, None, None, None, None
 
 
 def _backward_nonzero_rows(ctx, grad_output: torch.Tensor) -> torch.Tensor:
@@ -150,11 +152,11 @@ def _backward_nonzero_rows(ctx, grad_output: torch.Tensor) -> torch.Tensor:
         total = None  # d L / d h_1 summed over the steps, per row
         for t in range(num_steps):
             index = num_steps - 1 - t
-            sqrt_ab, sqrt_ratio, coef1, coef2, _ = ctx.coefficients[t]
+            _, sqrt_ratio, coef1, coef2, _ = ctx.coefficients[t]
             grad_x0 = grad * coef1
             if ctx.masks:
                 grad_x0 = grad_x0 * ctx.masks[index][member].reshape(k * b, 1).index_select(0, rows)
-            grad_x = torch.add(grad * coef2, grad_x0, alpha=sqrt_ab)
+            grad_x = torch.add(grad * coef2, grad_x0, alpha=ctx.x0_weights[t])
             h = grad_x0 * -sqrt_ratio
             for weight, derivative in zip(layers, reversed(ctx.derivatives[index])):
                 h = h * weight if weight.shape[-2] == 1 else torch.mm(h, weight)
@@ -185,12 +187,14 @@ def chain_by_hand(
     noise: torch.Tensor,
     schedule: NoiseSchedule,
     clip: float | None,
+    x0_weights: list[float],
 ) -> torch.Tensor | None:
     """The reverse chain's u_0 (``[N, K, B, 1]``) with the hand-written backward, or ``None`` where it does not
     apply (another activation, weights that need a gradient, no gradient asked for, inside ``torch.compile`` or
     ``torch.vmap``, or inside :func:`autograd_reverse_chain`): the caller then runs the autograd path.
 
-    ``params`` are the stacked denoiser weights of ``torchrl_vdrl.ensemble``; shapes as there.
+    ``params`` are the stacked denoiser weights of ``torchrl_vdrl.ensemble``; shapes as there. ``x0_weights`` are the
+    critic's weights of x_t in the implied x_0 (:attr:`DiffusionCritic.x0_weights`, set by its prior).
     """
     if not (_enabled and torch.is_grad_enabled() and condition.requires_grad) or schedule.adaptive_variance:
         return None  # (an adaptive reverse variance depends on the action too: autograd differentiates it)
@@ -207,4 +211,5 @@ def chain_by_hand(
         layers.append((weight, bias))
     if any(tensor.requires_grad for tensor in tensors):
         return None
-    return _ChainWithConditionGradient.apply(condition, layers, tensors[0], time_features, noise, schedule, clip)
+    return _ChainWithConditionGradient.apply(condition, layers, tensors[0], time_features, noise, schedule, clip,
+                                             x0_weights)

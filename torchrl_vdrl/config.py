@@ -99,6 +99,13 @@ def validate_config(cfg: Any) -> None:
             )
     if "noise_loss" in cfg.diffusion:
         _check(cfg, "diffusion.noise_loss", lambda v: v in LOSS_SHAPES, f"one of {LOSS_SHAPES}")
+    if "prior_std" in cfg.diffusion:
+        _check(cfg, "diffusion.prior_std", lambda v: _number(v) and 0 < v < float("inf"), "a finite number > 0")
+        if cfg.diffusion.prior_std != 1 and cfg.diffusion.get("reverse_variance", "posterior") in ("learned", "tweedie"):
+            raise ConfigError(
+                f"diffusion.prior_std={cfg.diffusion.prior_std!r} needs a constant reverse variance per step, not "
+                f"diffusion.reverse_variance={cfg.diffusion.reverse_variance} (its prior is N(0, 1) data's); set 1.0."
+            )
     if "location_loss" in cfg.diffusion:
         _check(cfg, "diffusion.location_loss", lambda v: v in LOSS_SHAPES, f"one of {LOSS_SHAPES}")
         if cfg.diffusion.location_loss != "l2" and not cfg.diffusion.location_regression:

@@ -13,7 +13,8 @@ MDPs with known Q, ``benchmarks/policy_evaluation.py``):
 
 - the **prior term** sqrt(1 - ab_t) u_t is the exact noise prediction for N(0, 1) data, so an untrained
   critic (r_theta's output layer at zero) samples a standard normal instead of noise amplified by
-  1 / sqrt(ab_T) (see :meth:`DiffusionCritic.noise_prediction`);
+  1 / sqrt(ab_T) (see :meth:`DiffusionCritic.noise_prediction`); ``prior_std=s`` makes it N(0, s^2)'s, an
+  ablation: a narrower start, and a steeper slope in u_t for the residual to cancel wherever the law is wider;
 - the **location** m_theta(s, a) (``DenoisingMLP(location_head=True)``) centres the diffusion on a learned
   function of (s, a) alone: the chain runs on u = x - m, and a sample is m + u. Eq. 10 is unchanged (it is
   the same noise-prediction loss for this eps_theta). Without it, the MLP must learn the mean as a
@@ -25,6 +26,7 @@ MDPs with known Q, ``benchmarks/policy_evaluation.py``):
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -87,6 +89,12 @@ class DiffusionCritic(TensorDictModuleBase):
             TorchRL's ``SACLoss`` default, a Huber loss at 1 *raw* return unit, taken on the de-normalised error
             and divided by scale^2, so that it is the squared error below one return unit and linear beyond: the
             few large TD errors near a termination pull with a bounded gradient. Needs ``location_regression > 0``.
+        prior_std: the standard deviation s, in normalised return units, of the law an untrained critic samples
+            (around m(s, a)): the prior term of eps_theta is the exact noise prediction for N(0, s^2) data (see
+            :meth:`noise_prediction`). The default 1 is the spread of the targets over the whole batch (the
+            normaliser's scale); s < 1 (ours) starts each critic as nearly certain of its return, so that its first
+            sampled targets are not as noisy as the whole batch is wide. Measured on InvertedPendulum and the
+            known-Q MDPs (README, "Where the paper is silent"). Needs a constant reverse variance per step.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -113,6 +121,7 @@ class DiffusionCritic(TensorDictModuleBase):
         detach_location: bool = False,
         noise_loss: str = "l2",
         location_loss: str = "l2",
+        prior_std: float = 1.0,
     ) -> None:
         super().__init__()
         for name, value in (("noise_loss", noise_loss), ("location_loss", location_loss)):
@@ -137,6 +146,14 @@ class DiffusionCritic(TensorDictModuleBase):
             raise ValueError(
                 "detach_location=True needs location_regression > 0: the location head would learn from nothing."
             )
+        if isinstance(prior_std, bool) or not (isinstance(prior_std, (int, float)) and 0 < prior_std < math.inf):
+            raise ValueError(f"prior_std must be a finite number > 0 (normalised return units), got {prior_std!r}.")
+        if prior_std != 1.0 and schedule.adaptive_variance:
+            raise ValueError(
+                f"prior_std={prior_std!r} needs a reverse variance that is a constant per step, not "
+                f"{schedule.reverse_variance!r}: the learned and Tweedie variances take N(0, 1) data's Var[x_0 | x_t] as "
+                "their prior."
+            )
         if schedule.learned_variance != getattr(denoiser, "learned_variance", False):
             raise ValueError(
                 f"NoiseSchedule(reverse_variance={schedule.reverse_variance!r}) needs a denoiser "
@@ -153,6 +170,20 @@ class DiffusionCritic(TensorDictModuleBase):
         self.detach_location = bool(detach_location)
         self.noise_loss = noise_loss
         self.location_loss = location_loss
+        self.prior_std = float(prior_std)
+        # The prior term's slope k_t (see noise_prediction) and w_t, the weight of x_t in the x_0 the reverse step
+        # implies, (1 - sqrt(1 - ab_t) k_t) / sqrt(ab_t), per step index; for prior_std = 1 exactly the schedule's
+        # sqrt(1 - ab_t) and sqrt(ab_t). A buffer (the loss indexes it with a tensor t) kept out of the state dict: a
+        # constant of the constructor's arguments, so that checkpoints of earlier versions still load.
+        if self.prior_std == 1.0:
+            slope = schedule.sqrt_one_minus_alphas_cumprod.clone()
+            self.x0_weights: list[float] = [step[0] for step in schedule.reverse_coefficients]
+        else:
+            ab = schedule.alphas_cumprod.double()
+            variance = ab * self.prior_std**2 + 1 - ab  # Var[x_t] for N(0, prior_std^2) data
+            slope = ((1 - ab).sqrt() / variance).float()
+            self.x0_weights = (ab.sqrt() * self.prior_std**2 / variance).tolist()
+        self.register_buffer("prior_slope", slope, persistent=False)
 
     @property
     def num_steps(self) -> int:
@@ -230,10 +261,10 @@ class DiffusionCritic(TensorDictModuleBase):
                 # it (the Gaussian attains it), but between the modes of a multimodal law Var[x_0 | x_t] can, and there
                 # the cap narrows the step (tweedie_x0_variance clamps alike).
                 x0_variance = schedule.x0_log_variance(variance_output.clamp(max=0.0), t).exp()
-            # x_0 implied by eps_theta = sqrt(1 - ab_t) x_t + residual (see noise_prediction), folded:
-            # (x_t - sqrt(1 - ab_t) eps_theta) / sqrt(ab_t) = sqrt(ab_t) x_t - sqrt((1 - ab_t) / ab_t) residual
-            sqrt_ab, sqrt_ratio = schedule.reverse_coefficients[t][:2]
-            x0 = self.clip(torch.add(x * sqrt_ab, residual, alpha=-sqrt_ratio))
+            # x_0 implied by eps_theta = k_t x_t + residual (see noise_prediction), folded: (x_t - sqrt(1 - ab_t)
+            # eps_theta) / sqrt(ab_t) = w_t x_t - sqrt((1 - ab_t) / ab_t) residual, w_t = sqrt(ab_t) for prior_std = 1
+            sqrt_ratio = schedule.reverse_coefficients[t][1]
+            x0 = self.clip(torch.add(x * self.x0_weights[t], residual, alpha=-sqrt_ratio))
             if x0_variance is None:
                 x = schedule.posterior_step(x0, x, t, noise[t])
             else:  # an adaptive variance's last step draws noise too, the chain's last draw
@@ -390,14 +421,16 @@ class DiffusionCritic(TensorDictModuleBase):
         return denoising + self.location_regression * distance.sum(-1)
 
     def noise_prediction(self, x_t: torch.Tensor, t: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
-        """eps_theta = sqrt(1 - alpha_bar_t) x_t + denoiser output.
+        """eps_theta = k_t x_t + denoiser output, k_t = sqrt(1 - ab_t) / (ab_t s^2 + 1 - ab_t) with s = ``prior_std``:
+        the exact noise prediction for N(0, s^2) data (k_t = sqrt(1 - ab_t) for the default s = 1).
 
-        The first term is the exact noise prediction for N(0, 1) data, so the denoiser learns the
+        With s = 1 the first term is the exact noise prediction for N(0, 1) data, so the denoiser learns the
         departure of the (normalised) return distribution from N(0, 1), and a denoiser whose output
         layer starts at zero samples N(0, 1): the critic starts as a standard normal around the running
         mean of the targets. Without it, an untrained denoiser's errors are amplified by
         1 / sqrt(alpha_bar_T) (~200 for the cosine schedule), samples pile up at the clipping bounds,
         and targets built from them inflate the normaliser's scale, which widens the samples again:
-        a feedback that drove return estimates to -1e5 within 100 updates in our tests.
+        a feedback that drove return estimates to -1e5 within 100 updates in our tests. With s < 1 an untrained
+        critic samples a law narrower than the spread of the targets over the whole batch (see ``prior_std``).
         """
-        return self.schedule.sqrt_one_minus_alphas_cumprod[t] * x_t + residual
+        return self.prior_slope[t] * x_t + residual

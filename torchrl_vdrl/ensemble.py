@@ -168,7 +168,7 @@ def ensemble_sample(
     location = stacked.location(flat_observation, flat_action)
     chain = chain_by_hand(
         critic.denoiser.body, params, condition, time_features, flat_noise, critic.schedule,
-        critic.clip_denoised,
+        critic.clip_denoised, critic.x0_weights,
     )
     if chain is None:
         samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target, location=location)

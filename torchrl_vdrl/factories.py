@@ -178,6 +178,7 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
         detach_location=diffusion.detach_location,
         noise_loss=diffusion.get("noise_loss", "l2"),  # absent from runs saved before the key existed
         location_loss=diffusion.get("location_loss", "l2"),
+        prior_std=diffusion.get("prior_std", 1.0),
     )
     return critic.to(device)
 
