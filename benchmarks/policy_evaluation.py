@@ -94,6 +94,7 @@ VARIANTS = {
     "ddim": {"critic": {"reverse_variance": "ddim"}},  # DDIM's deterministic reverse step (eta = 0) on the same denoiser
     "steps20": {"critic": {"steps": 20}},  # T = 20 diffusion steps (the paper's sec. 5.4 ablation), not 10
     "prior01": {"critic": {"prior_std": 0.1}},  # an untrained critic samples N(0, 0.1^2) around m(s, a), not N(0, 1)
+    "prior03": {"critic": {"prior_std": 0.3}},  # the same with N(0, 0.3^2)
     "expected_tweedie": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "tweedie"},
                          "loss": {"location_target": "expected"}},
 }
