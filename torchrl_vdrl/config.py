@@ -13,7 +13,7 @@ from .critic import CLIP_SIDES, LOSS_SHAPES
 from .denoiser import LOCATION_INITS
 from .ensemble import COUPLINGS
 from .loss import ACTOR_CRITICS, ACTOR_VALUES, CLIP_CENTRES
-from .schedule import REVERSE_VARIANCES, SCHEDULE_KINDS
+from .schedule import ADAPTIVE_VARIANCES, REVERSE_VARIANCES, SCHEDULE_KINDS
 from .target import LOCATION_TARGETS, SELECTION_RULES, TARGET_POLICIES
 
 ALGORITHMS = ("vdrl", "sac", "td3", "tqc")
@@ -101,7 +101,7 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, "diffusion.noise_loss", lambda v: v in LOSS_SHAPES, f"one of {LOSS_SHAPES}")
     if "prior_std" in cfg.diffusion:
         _check(cfg, "diffusion.prior_std", lambda v: _number(v) and 0 < v < float("inf"), "a finite number > 0")
-        if cfg.diffusion.prior_std != 1 and cfg.diffusion.get("reverse_variance", "posterior") in ("learned", "tweedie"):
+        if cfg.diffusion.prior_std != 1 and cfg.diffusion.get("reverse_variance", "posterior") in ADAPTIVE_VARIANCES:
             raise ConfigError(
                 f"diffusion.prior_std={cfg.diffusion.prior_std!r} needs a constant reverse variance per step, not "
                 f"diffusion.reverse_variance={cfg.diffusion.reverse_variance} (its prior is N(0, 1) data's); set 1.0."

@@ -25,6 +25,8 @@ SCHEDULE_KINDS = ("linear", "cosine", "vp")
 # ("learned", Bao et al., 2022) or read from the denoiser's slope in x_t ("tweedie", Tweedie's second-order formula),
 # or none at all: DDIM's deterministic step ("ddim", eta = 0), whose mean keeps the forward marginals without noise
 REVERSE_VARIANCES = ("posterior", "beta", "learned", "tweedie", "ddim")
+# The reverse variances whose sigma_t depends on the element (Var[x_0 | x_t]), not on the step alone
+ADAPTIVE_VARIANCES = ("learned", "tweedie")
 
 
 def _betas(num_steps: int, kind: str) -> torch.Tensor:
@@ -95,7 +97,7 @@ class NoiseSchedule(nn.Module):
         self.reverse_variance = reverse_variance
         self.learned_variance = reverse_variance == "learned"
         # sigma_t from Var[x_0 | x_t] per element (learned or tweedie) rather than a constant per step
-        self.adaptive_variance = reverse_variance in ("learned", "tweedie")
+        self.adaptive_variance = reverse_variance in ADAPTIVE_VARIANCES
         # One draw for x_T and one per noisy reverse step: DDPM's last step adds none, an adaptive variance's does.
         self.noise_draws = num_steps + 1 if self.adaptive_variance else num_steps
 
