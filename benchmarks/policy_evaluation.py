@@ -48,9 +48,12 @@ class Budget:
 # ~1% of mean |Q| in the bias. The chains get 18 000 updates: the diffusion critic approaches their fixed point
 # from below, overshoots it by ~1.5% at 6 000 updates and relaxes onto it over the next ~10 000 (+1.28% at
 # 9 000, +0.11% at 15 000, +0.01% at 18 000, seed 0), where the regression critic approaches from below only.
+# The linear-quadratic MDP under a Gaussian policy gets 12 000: every TD critic overshoots upward there (the
+# diffusion critic to +13% of mean |Q| at ~2 000 updates) and the diffusion critic takes ~8 000 updates to come back,
+# the regression critic ~3 000; at the old 4 000 the default was +9% on its way down (2026-12-18).
 BUDGETS = {
     "linear_quadratic": Budget(updates=8_000, every=1_000, tau=0.02),
-    "linear_quadratic_noisy_policy": Budget(updates=4_000, every=250, tau=0.02),
+    "linear_quadratic_noisy_policy": Budget(updates=12_000, every=750, tau=0.02),
     "self_loop_chain": Budget(updates=18_000, every=3_000, tau=0.1),
     "self_loop_chain_noisy_policy": Budget(updates=18_000, every=3_000, tau=0.1),
     "bimodal_chain": Budget(updates=4_000, every=500, tau=0.02, samples=64),
@@ -95,6 +98,7 @@ VARIANTS = {
     "steps20": {"critic": {"steps": 20}},  # T = 20 diffusion steps (the paper's sec. 5.4 ablation), not 10
     "prior01": {"critic": {"prior_std": 0.1}},  # an untrained critic samples N(0, 0.1^2) around m(s, a), not N(0, 1)
     "prior03": {"critic": {"prior_std": 0.3}},  # the same with N(0, 0.3^2)
+    "critic_lr_1e3": {"lr": 1e-3},  # the diffusion critic at Adam 1e-3 (the regression critic keeps 3e-4)
     "expected_tweedie": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "tweedie"},
                          "loss": {"location_target": "expected"}},
 }

@@ -116,6 +116,16 @@ def test_supervised_control_fits_the_true_q_on_the_same_batches():
         PolicyEvaluation(LinearQuadraticMDP(), {"supervised": {}})
 
 
+def test_a_variant_can_take_its_own_learning_rate():
+    """``"lr"`` in a variant sets that diffusion critic's Adam rate only: the baselines and the other variants keep the
+    run's, and the key does not reach the loss's constructor."""
+    run = PolicyEvaluation(SelfLoopChain(num_states=4), {"slow": {}, "fast": {"lr": 1e-2}}, num_cells=(16, 16),
+                           batch_size=32, lr=1e-4)
+    rates = {name: trained.optimizer.param_groups[0]["lr"] for name, trained in run.diffusion.items()}
+    assert rates == {"slow": 1e-4, "fast": 1e-2}
+    assert run.regression.optimizer.param_groups[0]["lr"] == 1e-4
+
+
 def test_clipped_target_prices_a_rare_loss_at_the_huber_location_not_the_mean():
     """One terminal step paying x_hi, or x_hi - 10 with probability 0.1 (no bootstrap): the mean is x_hi - 1, the Huber
     location at b = 1 x_hi - 0.11. A critic clipping its targets to +-1 around its own chain lands on the latter, 0.89

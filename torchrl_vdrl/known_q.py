@@ -422,7 +422,8 @@ class PolicyEvaluation:
     Args:
         mdp: the :class:`KnownQMDP`.
         variants: name -> ``{"denoiser": {...}, "critic": {...}, "loss": {...}}`` keywords of
-            :func:`make_diffusion_loss`; ``{}`` is VDRL with the library's defaults.
+            :func:`make_diffusion_loss`, and optionally ``"lr"``: that variant's own learning rate (the baselines
+            keep ``lr``); ``{}`` is VDRL with the library's defaults.
 
     Keyword Args:
         num_cells: hidden widths of every critic (the paper's 2x256).
@@ -459,8 +460,10 @@ class PolicyEvaluation:
         torch.manual_seed(seed)
         self.diffusion = {}
         for name, spec in variants.items():
+            spec = dict(spec)
+            variant_lr = spec.pop("lr", lr)
             loss = make_diffusion_loss(mdp, num_cells, **spec)
-            self.diffusion[name] = _trained(loss, loss.value_network_params, lr, tau)
+            self.diffusion[name] = _trained(loss, loss.value_network_params, variant_lr, tau)
         regression = make_regression_loss(mdp, num_cells)
         self.regression = _trained(regression, regression.qvalue_network_params, lr, tau)
         with torch.random.fork_rng():  # its initialisation leaves the stream of the critics' noise as it was
