@@ -49,6 +49,10 @@ def _number(value: Any) -> bool:
     return isinstance(value, Number) and not isinstance(value, bool)
 
 
+def _positive_finite(value: Any) -> bool:
+    return _number(value) and 0 < value < float("inf")
+
+
 def validate_config(cfg: Any) -> None:
     """Raises :class:`ConfigError` on the first bad value of a recipe config."""
     _check(cfg, "algo.name", lambda v: v in ALGORITHMS, f"one of {ALGORITHMS}")
@@ -100,7 +104,7 @@ def validate_config(cfg: Any) -> None:
     if "noise_loss" in cfg.diffusion:
         _check(cfg, "diffusion.noise_loss", lambda v: v in LOSS_SHAPES, f"one of {LOSS_SHAPES}")
     if "prior_std" in cfg.diffusion:
-        _check(cfg, "diffusion.prior_std", lambda v: _number(v) and 0 < v < float("inf"), "a finite number > 0")
+        _check(cfg, "diffusion.prior_std", _positive_finite, "a finite number > 0")
         if cfg.diffusion.prior_std != 1 and cfg.diffusion.get("reverse_variance", "posterior") in ADAPTIVE_VARIANCES:
             raise ConfigError(
                 f"diffusion.prior_std={cfg.diffusion.prior_std!r} needs a constant reverse variance per step, not "
@@ -141,7 +145,7 @@ def validate_config(cfg: Any) -> None:
                 raise ConfigError(f"algo.target_clip_side={cfg.algo.target_clip_side} needs algo.target_clip (the clip "
                                   "it sides); set a bound or leave the side at both.")
         if cfg.algo.get("target_clip") is not None:
-            _check(cfg, "algo.target_clip", lambda v: _number(v) and 0 < v < float("inf"), "null or a finite number > 0")
+            _check(cfg, "algo.target_clip", _positive_finite, "null or a finite number > 0")
             if centre == "location" and not cfg.diffusion.location_regression:
                 raise ConfigError(
                     "algo.target_clip needs diffusion.location_regression > 0 (the target is clipped around the critics' "

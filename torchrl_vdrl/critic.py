@@ -26,7 +26,6 @@ MDPs with known Q, ``benchmarks/policy_evaluation.py``):
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -34,7 +33,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from ._checks import check_count
+from ._checks import check_count, check_positive_finite
 from .denoiser import DenoisingMLP, has_location_head
 from .normalization import ReturnNormalizer
 from .schedule import NoiseSchedule
@@ -146,8 +145,7 @@ class DiffusionCritic(TensorDictModuleBase):
             raise ValueError(
                 "detach_location=True needs location_regression > 0: the location head would learn from nothing."
             )
-        if isinstance(prior_std, bool) or not (isinstance(prior_std, (int, float)) and 0 < prior_std < math.inf):
-            raise ValueError(f"prior_std must be a finite number > 0 (normalised return units), got {prior_std!r}.")
+        check_positive_finite("prior_std", prior_std, "(normalised return units)")
         if prior_std != 1.0 and schedule.adaptive_variance:
             raise ValueError(
                 f"prior_std={prior_std!r} needs a reverse variance that is a constant per step, not "

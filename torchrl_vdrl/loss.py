@@ -16,7 +16,7 @@ from torch import nn
 from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
-from ._checks import check_count
+from ._checks import check_count, check_positive_finite
 from .critic import CLIP_SIDES, DiffusionCritic
 from .denoiser import has_location_head
 from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_location, ensemble_sample
@@ -259,9 +259,7 @@ class VDRLLoss(LossModule):
         if actor_value == "location" and not has_location_head(critics[0].denoiser):
             raise ValueError("actor_value='location' needs a denoiser with a location head (location_head=True).")
         if target_clip is not None:
-            if isinstance(target_clip, bool) or not (isinstance(target_clip, (int, float)) and target_clip > 0
-                                                     and math.isfinite(target_clip)):
-                raise ValueError(f"target_clip must be a finite number > 0 (raw return units) or None, got {target_clip!r}.")
+            check_positive_finite("target_clip", target_clip, "(raw return units) or None")
             if target_clip_centre == "location" and not critics[0].location_regression:
                 raise ValueError(
                     "target_clip needs critics with location_regression > 0: the target is clipped around the critics' "
