@@ -77,10 +77,11 @@ def test_hand_backward_equals_autograd_and_vmap(num_samples, location_head, targ
 @pytest.mark.parametrize("reverse_variance", ["beta", "ddim"])
 def test_hand_backward_follows_the_schedules_step(reverse_variance):
     """The hand backward reads each step's coefficients from the schedule: beta's noise and DDIM's mean (its step
-    coefficients differ from the posterior's) give autograd's gradients, and DDIM's chain ignores the step noise."""
+    coefficients differ from the posterior's) give autograd's gradients, and DDIM's chain draws x_T alone."""
     critic, params = _ensemble(reverse_variance=reverse_variance)
     obs, act = torch.randn(6, 3), torch.rand(6, 2) * 2 - 1
-    noise = torch.randn(2, critic.num_steps, 2, 6, 1)
+    full = torch.randn(2, critic.num_steps, 2, 6, 1)  # x_T and every step's noise; DDIM's chain takes x_T alone
+    noise = full[:, : critic.noise_draws]
     fast, fast_grads, fast_graph = _sample_and_grad(critic, params, obs, act, noise, False)
     with autograd_reverse_chain():
         slow, slow_grads, _ = _sample_and_grad(critic, params, obs, act, noise, False)
@@ -89,12 +90,14 @@ def test_hand_backward_follows_the_schedules_step(reverse_variance):
     for g_fast, g_slow in zip(fast_grads, slow_grads):
         torch.testing.assert_close(g_fast, g_slow, rtol=1e-4, atol=1e-5)
     posterior, _ = _ensemble(reverse_variance="posterior")
-    posterior_out = ensemble_sample(posterior, params, obs, act, 2, noise=noise)
+    posterior_out = ensemble_sample(posterior, params, obs, act, 2, noise=full)
     assert (fast - posterior_out).abs().max() > 1e-3  # the step is not the posterior's
-    other_steps = torch.cat([noise[:, :1], torch.randn_like(noise[:, 1:])], 1)  # the same x_T, new step noise
-    plain = ensemble_sample(critic, params, obs, act, 2, noise=noise)
-    moved = (ensemble_sample(critic, params, obs, act, 2, noise=other_steps) - plain).abs().max()
-    assert (moved == 0) == (reverse_variance == "ddim")
+    if reverse_variance == "ddim":
+        assert critic.noise_draws == 1  # the chain has no step noise to draw
+    else:
+        other_steps = torch.cat([noise[:, :1], torch.randn_like(noise[:, 1:])], 1)  # the same x_T, new step noise
+        plain = ensemble_sample(critic, params, obs, act, 2, noise=noise)
+        assert (ensemble_sample(critic, params, obs, act, 2, noise=other_steps) - plain).abs().max() > 1e-3
 
 
 def test_hand_backward_follows_the_critics_prior():

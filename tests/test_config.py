@@ -222,7 +222,7 @@ def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
 def test_ddim_reverse_variance_reaches_the_critics_schedule():
     loss = _built_loss("env=InvertedPendulum", "diffusion.reverse_variance=ddim")
     schedule = loss.critic.schedule
-    assert schedule.reverse_variance == "ddim" and loss.critic.noise_draws == 10
+    assert schedule.reverse_variance == "ddim" and loss.critic.noise_draws == 1
     assert all(step[4] == 0.0 for step in schedule.reverse_coefficients)  # no step noise
 
 

@@ -101,7 +101,7 @@ def test_adaptive_reverse_variance_is_beta_tilde_plus_the_x0_uncertainty(kind):
 @pytest.mark.parametrize("kind", ["linear", "cosine", "vp"])
 def test_ddim_step_moves_x0_to_the_previous_noise_level_along_the_implied_noise(kind):
     schedule = NoiseSchedule(10, kind, reverse_variance="ddim")
-    assert schedule.noise_draws == 10 and not schedule.adaptive_variance
+    assert schedule.noise_draws == 1 and not schedule.adaptive_variance  # x_T alone
     x0, x_t = torch.randn(6, dtype=torch.float64), torch.randn(6, dtype=torch.float64)
     alphas_cumprod = torch.cumprod(1 - _betas(10, kind), 0)  # float64: 1 - ab_t of the linear kind's first steps is 1e-4
     for t in range(10):
@@ -112,6 +112,20 @@ def test_ddim_step_moves_x0_to_the_previous_noise_level_along_the_implied_noise(
         torch.testing.assert_close(step, expected, rtol=1e-5, atol=1e-6)
         assert schedule.reverse_coefficients[t][4] == 0.0
     torch.testing.assert_close(schedule.posterior_step(x0, x_t, 0, None), x0, rtol=1e-6, atol=1e-7)  # the last step
+
+
+def test_step_noise_hands_each_reverse_step_its_own_draw():
+    """Step t adds noise[t]; DDPM's last step and every DDIM step add none; an adaptive variance's last step adds the
+    chain's last draw, noise[T] (noise[0] is x_T, never a step's)."""
+    noise = torch.arange(11.0)
+
+    def draws(schedule: NoiseSchedule) -> list[float | None]:
+        return [None if (d := schedule.step_noise(noise, t)) is None else d.item() for t in range(10)]
+
+    assert draws(NoiseSchedule(10)) == [None, *range(1, 10)]
+    assert draws(NoiseSchedule(10, reverse_variance="beta")) == [None, *range(1, 10)]
+    assert draws(NoiseSchedule(10, reverse_variance="ddim")) == [None] * 10
+    assert draws(NoiseSchedule(10, reverse_variance="learned")) == [10, *range(1, 10)]
 
 
 def test_tweedie_x0_variance_reads_the_variance_from_the_residuals_slope():

@@ -74,12 +74,12 @@ class _ChainWithConditionGradient(torch.autograd.Function):
         layers: list[tuple[torch.Tensor, torch.Tensor]],  # the body's Linear layers: weight [N, out, in], bias [N, out]
         input_weight: torch.Tensor,  # [N, W, 1]: the x_t column of the first layer
         time_features: torch.Tensor,  # [T, N, 1, 1, W]
-        noise: torch.Tensor,  # [T, N, K, B, 1]
+        noise: torch.Tensor,  # [noise_draws, N, K, B, 1]
         schedule: NoiseSchedule,
         clip: float | None,
         x0_weights: list[float],  # w_t, the weight of x_t in the implied x_0 (DiffusionCritic.x0_weights)
     ) -> torch.Tensor:
-        num_steps, n, k, b, _ = noise.shape
+        num_steps, (_, n, k, b, _) = schedule.num_steps, noise.shape
         x_weight = input_weight.view(n, 1, 1, -1)
         x = noise[0]
         derivatives: list[list[torch.Tensor]] = []
@@ -98,7 +98,7 @@ class _ChainWithConditionGradient(torch.autograd.Function):
             if clip is not None:
                 masks.append((x0 >= -clip) & (x0 <= clip))  # where clamp passes the gradient, as torch's does
                 x0 = x0.clamp(-clip, clip)
-            x = schedule.posterior_step(x0, x, t, noise[t])
+            x = schedule.posterior_step(x0, x, t, schedule.step_noise(noise, t))
         ctx.layers, ctx.input_weight, ctx.coefficients = layers, input_weight, schedule.reverse_coefficients
         ctx.x0_weights = x0_weights
         ctx.derivatives, ctx.masks, ctx.shape = derivatives, masks, (num_steps, n, k, b)

@@ -189,7 +189,8 @@ class DiffusionCritic(TensorDictModuleBase):
 
     @property
     def noise_draws(self) -> int:
-        """The chain's noise draws per sample: x_T and one per noisy reverse step (T, or T + 1 with an adaptive variance)."""
+        """The chain's noise draws per sample: x_T and one per noisy reverse step (T; T + 1 with an adaptive variance; 1 for
+        DDIM, whose steps add none)."""
         return self.schedule.noise_draws
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -211,7 +212,7 @@ class DiffusionCritic(TensorDictModuleBase):
         Differentiable with respect to ``action``, ``observation`` and the denoiser's parameters.
         ``noise`` (``[noise_draws, num_samples, *batch, 1]``, drawn here when ``None``) fixes the chain's randomness:
         ``noise[0]`` is x_T and ``noise[t]`` the noise of reverse step t >= 1 (step 0 adds none, except with an adaptive
-        reverse variance, whose last step draws ``noise[T]``).
+        reverse variance, whose last step draws ``noise[T]``; DDIM's chain draws x_T alone).
         ``target=True`` de-normalises with the target copies' statistics (see ``ReturnNormalizer``): for a
         critic whose weights are the target (Polyak-averaged) weights.
         """
@@ -263,10 +264,7 @@ class DiffusionCritic(TensorDictModuleBase):
             # eps_theta) / sqrt(ab_t) = w_t x_t - sqrt((1 - ab_t) / ab_t) residual, w_t = sqrt(ab_t) for prior_std = 1
             sqrt_ratio = schedule.reverse_coefficients[t][1]
             x0 = self.clip(torch.add(x * self.x0_weights[t], residual, alpha=-sqrt_ratio))
-            if x0_variance is None:
-                x = schedule.posterior_step(x0, x, t, noise[t])
-            else:  # an adaptive variance's last step draws noise too, the chain's last draw
-                x = schedule.posterior_step(x0, x, t, noise[t] if t else noise[schedule.num_steps], x0_variance)
+            x = schedule.posterior_step(x0, x, t, schedule.step_noise(noise, t), x0_variance)
         return self.to_returns(x, location, target=target)
 
     @staticmethod

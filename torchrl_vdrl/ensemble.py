@@ -163,7 +163,7 @@ def ensemble_sample(
     flat_observation, flat_action = _flat(observation, action)
     steps = torch.arange(critic.num_steps, device=observation.device)
     time_features = stacked.time_table(steps).transpose(0, 1).unsqueeze(2).unsqueeze(2)  # [T, N, 1, 1, W]
-    flat_noise = noise.reshape(n, critic.noise_draws, num_samples, -1, 1).transpose(0, 1)  # [T (+1), N, K, B, 1]
+    flat_noise = noise.reshape(n, critic.noise_draws, num_samples, -1, 1).transpose(0, 1)  # [noise_draws, N, K, B, 1]
     condition = stacked.condition(flat_observation, flat_action)
     location = stacked.location(flat_observation, flat_action)
     chain = chain_by_hand(

@@ -98,8 +98,9 @@ class NoiseSchedule(nn.Module):
         self.learned_variance = reverse_variance == "learned"
         # sigma_t from Var[x_0 | x_t] per element (learned or tweedie) rather than a constant per step
         self.adaptive_variance = reverse_variance in ADAPTIVE_VARIANCES
-        # One draw for x_T and one per noisy reverse step: DDPM's last step adds none, an adaptive variance's does.
-        self.noise_draws = num_steps + 1 if self.adaptive_variance else num_steps
+        # One draw for x_T and one per noisy reverse step: DDPM's last step adds none, an adaptive variance's does,
+        # and DDIM's chain adds none at all (x_T alone).
+        self.noise_draws = num_steps + 1 if self.adaptive_variance else 1 if reverse_variance == "ddim" else num_steps
 
         betas = _betas(num_steps, kind)
         alphas = 1 - betas
@@ -183,6 +184,14 @@ class NoiseSchedule(nn.Module):
     def predict_start(self, x_t: torch.Tensor, t: int, eps: torch.Tensor) -> torch.Tensor:
         """x_0 implied by x_t and the predicted noise eps at step index t."""
         return self.sqrt_recip_alphas_cumprod[t] * x_t - self.sqrt_recipm1_alphas_cumprod[t] * eps
+
+    def step_noise(self, noise: torch.Tensor, t: int) -> torch.Tensor | None:
+        """The draw that reverse step ``t`` adds, from a chain's ``noise`` (``[noise_draws, ...]``, ``noise[0]`` its
+        x_T): ``noise[t]``, or ``None`` where the step adds none (DDPM's last step, every DDIM step); an adaptive
+        variance's last step adds one too, the chain's last draw ``noise[T]``."""
+        if self.adaptive_variance:
+            return noise[t] if t else noise[self.num_steps]
+        return noise[t] if t and self.reverse_variance != "ddim" else None
 
     def posterior_step(
         self,
