@@ -94,10 +94,8 @@ def _transformed() -> bool:
 
 def mish(x: torch.Tensor) -> torch.Tensor:
     """x * tanh(softplus(x)), forward and backward each one fused kernel."""
-    if torch.compiler.is_compiling():
-        return _value(x)  # the one-exponential formula, fused by the compiler (module docstring)
-    if _transformed():
-        return F.mish(x)
+    if _transformed():  # the compiler fuses the one-exponential formula (module docstring); vmap / grad take F.mish
+        return _value(x) if torch.compiler.is_compiling() else F.mish(x)
     if not (torch.is_grad_enabled() and x.requires_grad):
         # Forward only (the target's chain, evaluation): one output written instead of three kept for a backward.
         return _Kernels.call("value", x.reshape(-1)).view(x.shape)
