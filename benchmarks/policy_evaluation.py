@@ -62,6 +62,7 @@ BUDGETS = {
 VARIANTS = {
     "default": {},  # VDRLLoss and DiffusionCritic defaults: eq. 11 min, shared chain noise
     "mean": {"loss": {"selection": "mean"}},  # no sample selection
+    "denoise_shared": {"loss": {"denoising_coupling": "shared"}},  # eq. 10's (t, epsilon) shared by the critics
     "no_location": {"denoiser": {"location_head": False}},  # the denoiser without its location m(s, a)
     "independent": {"loss": {"coupling": "independent"}},  # separate chain noise per critic
     "previous": {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}},  # before issue #10

@@ -44,6 +44,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("checkpoint.interval=-10", "checkpoint.interval"),
         ("algo.selection=max", "algo.selection"),
         ("algo.coupling=paired", "algo.coupling"),
+        ("algo.denoising_coupling=paired", "algo.denoising_coupling"),
         ("diffusion.location_head=maybe", "diffusion.location_head"),
         ("diffusion.location_regression=-0.5", "diffusion.location_regression"),
         ("diffusion.location_regression=[1]", "diffusion.location_regression"),
@@ -217,6 +218,11 @@ def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
         env.close()
     assert critic.schedule.reverse_variance == "learned" and critic.noise_draws == cfg.diffusion.steps + 1
     assert critic.denoiser.learned_variance and critic.denoiser.body[-1].out_features == 2
+
+
+def test_denoising_coupling_reaches_the_loss():
+    assert _built_loss("env=InvertedPendulum").denoising_coupling == "independent"
+    assert _built_loss("env=InvertedPendulum", "algo.denoising_coupling=shared").denoising_coupling == "shared"
 
 
 def test_ddim_reverse_variance_reaches_the_critics_schedule():

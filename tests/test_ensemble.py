@@ -150,3 +150,45 @@ def test_fast_mish_loss_equals_nn_mish_loss():
         torch.testing.assert_close(outputs[0][0][key], outputs[1][0][key], rtol=1e-5, atol=1e-5)
     for a, b in zip(outputs[0][1], outputs[1][1]):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("reference", [False, True])
+def test_shared_denoising_coupling_deals_every_member_the_same_noise_level_and_noise(reference):
+    """coupling="shared" draws eq. 10's (t, epsilon) once for all members: identical members then score identical
+    terms, equal to eq. 10 at that one draw; independent draws give identical members different terms."""
+    critic, params = _members()
+    same = params.detach().apply(lambda v: v[:1].expand_as(v).clone())  # three copies of the first member
+    obs, act, y = torch.randn(6, 3), torch.randn(6, 2), torch.randn(6, 1) * 20 + 100
+    torch.manual_seed(3)
+    shared = ensemble_denoising_loss(critic, same, obs, act, y, coupling="shared", reference=reference)
+    independent = ensemble_denoising_loss(critic, same, obs, act, y, reference=reference)
+    assert shared.shape == independent.shape == (3, 6)
+    assert torch.equal(shared[0], shared[1]) and torch.equal(shared[0], shared[2])
+    assert (independent[0] - independent[1]).abs().max() > 1e-3
+    torch.manual_seed(3)  # the same single draw, made by hand in the function's order (t, then epsilon)
+    t, noise = torch.randint(0, critic.num_steps, (1, 6)), torch.randn(1, 6, 1)
+    by_hand = ensemble_denoising_loss(critic, same, obs, act, y, t=t.expand(3, 6), noise=noise.expand(3, 6, 1),
+                                      reference=reference)
+    torch.testing.assert_close(shared, by_hand, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="denoising coupling 'paired'"):
+        ensemble_denoising_loss(critic, same, obs, act, y, coupling="paired")
+
+
+@pytest.mark.parametrize("denoising_coupling", ["shared", "independent"])
+def test_vdrl_loss_passes_its_denoising_coupling_to_eq_10(denoising_coupling):
+    """Two identical critics get identical eq. 10 gradients exactly when their (t, epsilon) are shared."""
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(4))
+    for layer in (critic.denoiser.body[-1], critic.denoiser.location_net[-1]):
+        nn.init.normal_(layer.weight, std=0.3)
+    twin = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(4))
+    twin.denoiser.load_state_dict(critic.denoiser.state_dict())
+    loss = VDRLLoss(make_tanh_actor(3, 2), [critic, twin], denoising_coupling=denoising_coupling)
+    loss(make_batch(32, 3, 2))["loss_qvalue"].backward()
+    grads = [v.grad for v in loss.value_network_params.values(True, True) if v.requires_grad]
+    differences = [(g[0] - g[1]).abs().max().item() for g in grads]
+    if denoising_coupling == "shared":
+        assert max(differences) < 1e-6
+    else:
+        assert max(differences) > 1e-4
+    with pytest.raises(ValueError, match="denoising_coupling 'paired'"):
+        VDRLLoss(make_tanh_actor(3, 2), critic, denoising_coupling="paired")

@@ -123,6 +123,8 @@ def validate_config(cfg: Any) -> None:
     if cfg.algo.name == "vdrl":
         _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
         _check(cfg, "algo.coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
+        if "denoising_coupling" in cfg.algo:  # absent from runs saved before the key existed
+            _check(cfg, "algo.denoising_coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
         _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
         _check(cfg, "algo.entropy", lambda v: isinstance(v, bool), "true or false")
         if "target_policy" in cfg.algo:

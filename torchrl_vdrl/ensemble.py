@@ -113,9 +113,9 @@ class _StackedDenoisingMLP:
         return h.view(n, k, b, -1), tangent.view(n, k, b, -1)
 
 
-def check_coupling(coupling: str) -> None:
+def check_coupling(coupling: str, name: str = "coupling") -> None:
     if coupling not in COUPLINGS:
-        raise ValueError(f"Unknown sample coupling {coupling!r}; allowed couplings are {COUPLINGS}.")
+        raise ValueError(f"Unknown {name} {coupling!r}; allowed couplings are {COUPLINGS}.")
 
 
 def _flat(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,6 +219,7 @@ def ensemble_denoising_loss(
     target_clip_side: str = "both",
     t: torch.Tensor | None = None,
     noise: torch.Tensor | None = None,
+    coupling: str = "independent",
     reference: bool = False,
     randomness: str = "error",
 ) -> torch.Tensor:
@@ -229,15 +230,19 @@ def ensemble_denoising_loss(
     regression fits instead of ``target_return`` (``None``: ``target_return``); ``target_clip`` bounds both around each
     member's own location, or around ``clip_anchor`` (raw returns, ``[N, *batch, 1]``: one per member) when it is given
     (:meth:`DiffusionCritic.centre`), on ``target_clip_side``. ``t`` (``[N, *batch]``) and ``noise``
-    (``[N, *batch, 1]``) are drawn when ``None``. The normaliser is left untouched: update it once,
-    outside, with :meth:`ReturnNormalizer.update_`. ``randomness``: as for :func:`ensemble_sample`.
+    (``[N, *batch, 1]``) are drawn when ``None``: one draw per member, or with ``coupling="shared"`` one draw for all
+    (common random numbers: the members' stochastic gradients then differ by their weights alone, not by which
+    noise level and noise each was dealt). The normaliser is left untouched: update it once, outside, with
+    :meth:`ReturnNormalizer.update_`. ``randomness``: as for :func:`ensemble_sample`.
     """
+    check_coupling(coupling, "denoising coupling")
     n = params.batch_size[0]
     batch = observation.shape[:-1]
+    members = 1 if coupling == "shared" else n
     if t is None:
-        t = torch.randint(0, critic.num_steps, (n, *batch), device=observation.device)
+        t = torch.randint(0, critic.num_steps, (members, *batch), device=observation.device).expand(n, *batch)
     if noise is None:
-        noise = torch.randn(n, *batch, 1, device=observation.device, dtype=observation.dtype)
+        noise = torch.randn(members, *batch, 1, device=observation.device, dtype=observation.dtype).expand(n, *batch, 1)
     if not per_member_targets:
         target_return = target_return.expand(n, *target_return.shape)
         if location_target is not None:

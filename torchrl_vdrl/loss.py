@@ -99,6 +99,11 @@ class VDRLLoss(LossModule):
         selection: the target's selection rule, ``"min"`` (eq. 11), ``"mean"`` or ``"independent"``.
         coupling: ``"shared"``: the N critics sample from the same chain noise, in the target, the actor
             loss and ``q_estimate`` (see above); ``"independent"``: separate noise per critic.
+        denoising_coupling: how eq. 10's noise level t and noise epsilon are drawn for the N critics:
+            ``"independent"`` (one draw per critic, as N separately trained DDPMs would draw them) or ``"shared"``
+            (ours, an ablation: one draw for all, common random numbers, so that the critics' stochastic gradients
+            differ by their weights alone). Each critic's loss is eq. 10 either way; only the critics' joint noise
+            differs, and with it how far apart they drift, which eq. 11's minimum turns into pessimism.
         num_samples: K, return samples per critic in the actor loss.
         target_samples: draws per target critic averaged into its Z_i(s', a') before eq. 11's selection (1: the
             paper's single sample; see :class:`SampleSelectionTarget`).
@@ -221,6 +226,7 @@ class VDRLLoss(LossModule):
         num_value_nets: int = 2,
         selection: str = "min",
         coupling: str = "shared",
+        denoising_coupling: str = "independent",
         num_samples: int = 1,
         target_samples: int = 1,
         targets_per_transition: int = 1,
@@ -255,6 +261,7 @@ class VDRLLoss(LossModule):
         if actor_value not in ACTOR_VALUES:
             raise ValueError(f"Unknown actor_value {actor_value!r}; allowed are {ACTOR_VALUES}.")
         check_coupling(coupling)
+        check_coupling(denoising_coupling, "denoising_coupling")
         critics = self._ensemble_members(value_network, num_value_nets)
         if actor_value == "location" and not has_location_head(critics[0].denoiser):
             raise ValueError("actor_value='location' needs a denoiser with a location head (location_head=True).")
@@ -286,6 +293,7 @@ class VDRLLoss(LossModule):
             )
         self.location_target = location_target
         self.coupling = coupling
+        self.denoising_coupling = denoising_coupling
         self.num_value_nets = num_value_nets
         self.num_samples = num_samples
         self.targets_per_transition = targets_per_transition
@@ -535,7 +543,7 @@ class VDRLLoss(LossModule):
         loss = ensemble_denoising_loss(
             self.critic, self.value_network_params, *scored_inputs, target, per_member_targets=independent,
             location_target=location_target, target_clip=self.target_clip, clip_anchor=clip_anchor,
-            target_clip_side=self.target_clip_side, randomness=self.vmap_randomness,
+            target_clip_side=self.target_clip_side, coupling=self.denoising_coupling, randomness=self.vmap_randomness,
         ).sum(0)
         if draws > 1:
             # The M-sample estimate of eq. 10's expectation over the target, per transition.
