@@ -94,6 +94,8 @@ def test_hand_backward_follows_the_schedules_step(reverse_variance):
     assert (fast - posterior_out).abs().max() > 1e-3  # the step is not the posterior's
     if reverse_variance == "ddim":
         assert critic.noise_draws == 1  # the chain has no step noise to draw
+        with pytest.raises(ValueError, match=r"noise has shape \(2, 5, 2, 6, 1\); expected \[2, 1, .*'ddim': 1"):
+            ensemble_sample(critic, params, obs, act, 2, noise=full)  # step noise it would ignore is an error, not silent
     else:
         other_steps = torch.cat([noise[:, :1], torch.randn_like(noise[:, 1:])], 1)  # the same x_T, new step noise
         plain = ensemble_sample(critic, params, obs, act, 2, noise=noise)

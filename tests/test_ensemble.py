@@ -170,6 +170,10 @@ def test_shared_denoising_coupling_deals_every_member_the_same_noise_level_and_n
     by_hand = ensemble_denoising_loss(critic, same, obs, act, y, t=t.expand(3, 6), noise=noise.expand(3, 6, 1),
                                       reference=reference)
     torch.testing.assert_close(shared, by_hand, rtol=1e-6, atol=1e-6)
+    # M targets per transition (a leading batch dimension, targets_per_transition): shared across the members only
+    repeated = ensemble_denoising_loss(critic, same, obs.expand(2, 6, 3), act.expand(2, 6, 2), y.expand(2, 6, 1),
+                                       coupling="shared", reference=reference)
+    assert torch.equal(repeated[0], repeated[1]) and (repeated[0, 0] - repeated[0, 1]).abs().max() > 1e-3
     with pytest.raises(ValueError, match="denoising coupling 'paired'"):
         ensemble_denoising_loss(critic, same, obs, act, y, coupling="paired")
 

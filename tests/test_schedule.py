@@ -126,6 +126,7 @@ def test_step_noise_hands_each_reverse_step_its_own_draw():
     assert draws(NoiseSchedule(10, reverse_variance="beta")) == [None, *range(1, 10)]
     assert draws(NoiseSchedule(10, reverse_variance="ddim")) == [None] * 10
     assert draws(NoiseSchedule(10, reverse_variance="learned")) == [10, *range(1, 10)]
+    assert draws(NoiseSchedule(10, reverse_variance="tweedie")) == [10, *range(1, 10)]
 
 
 def test_tweedie_x0_variance_reads_the_variance_from_the_residuals_slope():

@@ -79,7 +79,8 @@ class _ChainWithConditionGradient(torch.autograd.Function):
         clip: float | None,
         x0_weights: list[float],  # w_t, the weight of x_t in the implied x_0 (DiffusionCritic.x0_weights)
     ) -> torch.Tensor:
-        num_steps, (_, n, k, b, _) = schedule.num_steps, noise.shape
+        num_steps = schedule.num_steps  # noise holds noise_draws tensors: T, T + 1 or, for DDIM, x_T alone
+        _, n, k, b, _ = noise.shape
         x_weight = input_weight.view(n, 1, 1, -1)
         x = noise[0]
         derivatives: list[list[torch.Tensor]] = []

@@ -113,7 +113,8 @@ class _StackedDenoisingMLP:
         return h.view(n, k, b, -1), tangent.view(n, k, b, -1)
 
 
-def check_coupling(coupling: str, name: str = "coupling") -> None:
+def check_coupling(coupling: str, name: str = "sample coupling") -> None:
+    """A ``ValueError`` naming ``name``, the bad value and the allowed ones, unless ``coupling`` is one of COUPLINGS."""
     if coupling not in COUPLINGS:
         raise ValueError(f"Unknown {name} {coupling!r}; allowed couplings are {COUPLINGS}.")
 
@@ -152,6 +153,9 @@ def ensemble_sample(
         members = 1 if coupling == "shared" else n
         noise = torch.randn(members, critic.noise_draws, num_samples, *batch, 1, device=observation.device, dtype=observation.dtype)
         noise = noise.expand(n, *noise.shape[1:])
+    elif noise.shape[:2] != (n, critic.noise_draws):
+        raise ValueError(f"noise has shape {tuple(noise.shape)}; expected [{n}, {critic.noise_draws}, num_samples, *batch, 1] "
+                         f"(noise draws per chain with reverse_variance={critic.schedule.reverse_variance!r}: {critic.noise_draws}).")
     if reference or not isinstance(critic.denoiser, DenoisingMLP):
 
         def member(member_params: TensorDictBase, member_noise: torch.Tensor) -> torch.Tensor:
