@@ -191,7 +191,7 @@ class NoiseSchedule(nn.Module):
         variance's last step adds one too, the chain's last draw ``noise[T]``."""
         if self.adaptive_variance:
             return noise[t] if t else noise[self.num_steps]
-        return noise[t] if t and self.reverse_variance != "ddim" else None
+        return noise[t] if self.reverse_coefficients[t][4] else None  # a fixed sigma_t: noise only where it is > 0
 
     def posterior_step(
         self,
