@@ -2,7 +2,8 @@
 
 No network and no bootstrap: x-hat_0 = E[x_0 | x_t] in closed form, for a Gaussian return law (the chain's width
 against the law's) and for a law of two atoms, 90% and 10%, one gap apart (a rare loss, as `rare_loss_chain`
-of the known-Q benchmark has): the chain's mean error in gaps and the mass it puts near the rare atom (0.10). Any
+of the known-Q benchmark has): the chain's mean error in gaps and the mass it puts near the rare atom (0.10); and, for
+two atoms near an even split (the coin chain's), the chain's *mass gain*, how much it amplifies an imbalance. Any
 error printed here is the sampler's, which a learned critic inherits and eq. 11's bootstrap carries on. Widths and
 gaps are in normaliser units (the space the chain runs in).
 
@@ -31,10 +32,11 @@ def _gaussian_moments(x: torch.Tensor, ab: torch.Tensor, width: float) -> tuple[
     return ab.sqrt() * width**2 * x / denominator, torch.full_like(x, (width**2 * (1 - ab) / denominator).item())
 
 
-def _atom_moments(x: torch.Tensor, ab: torch.Tensor, gap: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """E and Var of x_0 given x_t for atoms at +0.1 gap (90%) and -0.9 gap (10%): mean 0."""
-    atoms = torch.tensor([RARE * gap, -(1 - RARE) * gap], dtype=x.dtype)
-    log_prior = torch.tensor([1 - RARE, RARE], dtype=x.dtype).log()
+def _atom_moments(x: torch.Tensor, ab: torch.Tensor, gap: float, low: float = RARE) -> tuple[torch.Tensor, torch.Tensor]:
+    """E and Var of x_0 given x_t for two atoms one ``gap`` apart, the lower with probability ``low`` (by default
+    +0.1 gap (90%) and -0.9 gap (10%)): mean 0."""
+    atoms = torch.tensor([low * gap, -(1 - low) * gap], dtype=x.dtype)
+    log_prior = torch.tensor([1 - low, low], dtype=x.dtype).log()
     weights = (log_prior - (x[:, None] - ab.sqrt() * atoms) ** 2 / (2 * (1 - ab))).softmax(-1)
     mean = (weights * atoms).sum(-1)
     return mean, (weights * atoms**2).sum(-1) - mean**2
@@ -52,6 +54,20 @@ def run_chain(schedule: NoiseSchedule, moments, samples: int, adaptive: bool, se
     return x
 
 
+def low_mass(u: torch.Tensor, gap: float, low: float) -> float:
+    """The share of samples nearer the lower of :func:`_atom_moments`'s atoms than the upper."""
+    return (u < (low - 0.5) * gap).double().mean().item()
+
+
+def mass_gain(schedule: NoiseSchedule, gap: float, adaptive: bool, samples: int, step: float = 0.05) -> float:
+    """d(mass out) / d(mass in) of the lower atom around a fair coin (0.5 +- ``step``), on common random numbers.
+    Above 1 the chain sharpens an imbalance toward the likelier atom, and every bootstrapped backup that samples
+    the critic's own law repeats it; below 1 it pulls the law toward an even split."""
+    out = [low_mass(run_chain(schedule, lambda x, ab: _atom_moments(x, ab, gap, p), samples, adaptive), gap, p)
+           for p in (0.5 - step, 0.5 + step)]
+    return (out[1] - out[0]) / (2 * step)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=10)
@@ -66,8 +82,9 @@ def main() -> None:
     }
     print(f"T = {args.steps}, {args.kind} schedule, exact denoiser, {args.samples} chains per cell\n")
     print("| reverse step | " + " | ".join(f"width ratio at {w}" for w in WIDTHS) + " | "
-          + " | ".join(f"mean error / gap, rare mass at gap {g}" for g in GAPS) + " |")
-    print("|---" * (1 + len(WIDTHS) + len(GAPS)) + "|")
+          + " | ".join(f"mean error / gap, rare mass at gap {g}" for g in GAPS) + " | "
+          + " | ".join(f"mass gain at a fair coin, gap {g}" for g in GAPS) + " |")
+    print("|---" * (1 + len(WIDTHS) + 2 * len(GAPS)) + "|")
     for name, (schedule, adaptive) in rows.items():
         cells = []
         for width in WIDTHS:
@@ -75,10 +92,11 @@ def main() -> None:
             cells.append(f"{u.std().item() / width:.3f}")
         for gap in GAPS:
             u = run_chain(schedule, lambda x, ab: _atom_moments(x, ab, gap), args.samples, adaptive)
-            rare = (u < -0.4 * gap).double().mean().item()  # nearer the rare atom than the common one
-            cells.append(f"{u.mean().item() / gap:+.4f}, {rare:.3f}")
+            cells.append(f"{u.mean().item() / gap:+.4f}, {low_mass(u, gap, RARE):.3f}")
+        for gap in GAPS:
+            cells.append(f"{mass_gain(schedule, gap, adaptive, args.samples):.3f}")
         print(f"| {name} | " + " | ".join(cells) + " |")
-    print(f"\n(truth: width ratio 1, mean error 0, rare mass {RARE:.3f})")
+    print(f"\n(truth: width ratio 1, mean error 0, rare mass {RARE:.3f}, mass gain 1)")
 
 
 if __name__ == "__main__":

@@ -87,3 +87,18 @@ def test_ddim_misplaces_a_rare_atoms_mean_less_than_beta_tilde_steps_with_an_exa
     ddim = bench.run_chain(NoiseSchedule(10, reverse_variance="ddim"), atoms, 100_000, adaptive=False)
     assert posterior.mean() > 0.025 and (posterior < -0.4).double().mean() < 0.075
     assert 0 < ddim.mean() < 0.5 * posterior.mean() and (ddim < -0.4).double().mean() > 0.08
+
+
+def test_beta_tilde_steps_sharpen_a_near_even_two_atom_law_and_the_exact_step_does_not():
+    # Around a fair coin one normaliser unit wide the 10-step chain of beta-tilde steps moves ~1.16 of any imbalance
+    # in the law's input mass to its output (the likelier atom gains), beta steps ~0.85 (toward an even split); the
+    # exact Var[x_0 | x_t] step passes it through unchanged. Common random numbers keep the difference precise.
+    from torchrl_vdrl import NoiseSchedule
+
+    bench = load_benchmark("sampler_error")
+    assert bench.mass_gain(NoiseSchedule(10), 1.0, adaptive=False, samples=100_000) > 1.1
+    assert bench.mass_gain(NoiseSchedule(10, reverse_variance="beta"), 1.0, adaptive=False, samples=100_000) < 0.9
+    exact = bench.mass_gain(NoiseSchedule(10, reverse_variance="tweedie"), 1.0, adaptive=True, samples=100_000)
+    assert abs(exact - 1) < 0.04
+    fair = bench.run_chain(NoiseSchedule(10), lambda x, ab: bench._atom_moments(x, ab, 1.0, 0.5), 100_000, False)
+    assert abs(bench.low_mass(fair, 1.0, 0.5) - 0.5) < 0.01  # an even split stays even: the gain is about imbalance
