@@ -85,8 +85,8 @@ def test_ddim_misplaces_a_rare_atoms_mean_less_than_beta_tilde_steps_with_an_exa
     atoms = lambda x, ab: bench._atom_moments(x, ab, 1.0)  # noqa: E731  (atoms at +0.1 and -0.9)
     posterior = bench.run_chain(NoiseSchedule(10), atoms, 100_000, adaptive=False)
     ddim = bench.run_chain(NoiseSchedule(10, reverse_variance="ddim"), atoms, 100_000, adaptive=False)
-    assert posterior.mean() > 0.025 and (posterior < -0.4).double().mean() < 0.075
-    assert 0 < ddim.mean() < 0.5 * posterior.mean() and (ddim < -0.4).double().mean() > 0.08
+    assert posterior.mean() > 0.025 and bench.low_mass(posterior, 1.0, bench.RARE) < 0.075
+    assert 0 < ddim.mean() < 0.5 * posterior.mean() and bench.low_mass(ddim, 1.0, bench.RARE) > 0.08
 
 
 def test_beta_tilde_steps_sharpen_a_near_even_two_atom_law_and_the_exact_step_does_not():
