@@ -11,7 +11,7 @@ nets) are trained through their real value losses on the *same* batches of off-p
 fixed policy, beside a supervised control (the same MLP regressed on the true Q of each batch). Printed and plotted
 over updates: the bias and mean absolute error of Q_est on a grid, the per-backup residual E[Z(s, a)] - E[y(s, a)],
 the sample spread, the action-gradient error, the curvature in a against the true one (what sets a Gaussian actor's
-width), the min-of-samples pessimism E[min] - E[mean] of the targets, and, on the coin chain, the mass at each of the
+width), the min-of-samples pessimism E[min] - E[mean] of the targets (and of the critics' means), and, on the coin chain, the mass at each of the
 two true return atoms. At the end, every figure is checked against the targets of
 issue #10 (``TARGETS`` below). Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
 ``<out>/report.md`` and ``<out>/*.png``.
@@ -62,6 +62,9 @@ BUDGETS = {
 VARIANTS = {
     "default": {},  # VDRLLoss and DiffusionCritic defaults: eq. 11 min, shared chain noise
     "mean": {"loss": {"selection": "mean"}},  # no sample selection
+    # one draw of the target critic whose mean over 4 (8) further coupled draws is lower (DSAC-T's twin selection)
+    "lower_mean4": {"loss": {"selection": "lower_mean", "target_samples": 4}},
+    "lower_mean8": {"loss": {"selection": "lower_mean", "target_samples": 8}},
     "denoise_shared": {"loss": {"denoising_coupling": "shared"}},  # eq. 10's (t, epsilon) shared by the critics
     "no_location": {"denoiser": {"location_head": False}},  # the denoiser without its location m(s, a)
     "independent": {"loss": {"coupling": "independent"}},  # separate chain noise per critic
@@ -97,6 +100,7 @@ VARIANTS = {
     "tweedie_variance": {"critic": {"reverse_variance": "tweedie"}},
     "ddim": {"critic": {"reverse_variance": "ddim"}},  # DDIM's deterministic reverse step (eta = 0) on the same denoiser
     "steps20": {"critic": {"steps": 20}},  # T = 20 diffusion steps (the paper's sec. 5.4 ablation), not 10
+    "max_beta095": {"critic": {"max_beta": 0.95}},  # the cosine schedule's betas clipped at 0.95, not 0.999
     "prior01": {"critic": {"prior_std": 0.1}},  # an untrained critic samples N(0, 0.1^2) around m(s, a), not N(0, 1)
     "prior03": {"critic": {"prior_std": 0.3}},  # the same with N(0, 0.3^2)
     "critic_lr_1e3": {"lr": 1e-3},  # the diffusion critic at Adam 1e-3 (the regression critic keeps 3e-4)
@@ -152,7 +156,7 @@ def _settled(results: list[dict], mdp: str, critic: str, key: str) -> list[float
 # Beside the VDRL variants: the regression twin critic, and the supervised control (the same MLP regressed on the
 # true Q: a fitting transient of the network itself, such as the curvature overshoot, shows there too).
 BASELINES = ("regression", "supervised")
-COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "grad_error", "curvature", "mode_low", "mode_high", "between"]
+COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "mean_pessimism", "grad_error", "curvature", "mode_low", "mode_high", "between"]
 
 
 def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:

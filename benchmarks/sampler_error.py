@@ -8,8 +8,12 @@ error printed here is the sampler's, which a learned critic inherits and eq. 11'
 gaps are in normaliser units (the space the chain runs in).
 
 Rows: the reverse steps of ``NoiseSchedule(reverse_variance=)`` with a fixed variance (``posterior``: DDPM's
-beta-tilde, the default; ``beta``; ``ddim``: DDIM's deterministic step) and ``exact adaptive``: the Gaussian step
-with the exact Var[x_0 | x_t] (what ``tweedie`` and ``learned`` estimate from the network).
+beta-tilde, the default, also with the betas clipped at 0.95 instead of 0.999, ``max_beta``; ``beta``; ``ddim``: DDIM's
+deterministic step) and ``exact adaptive``: the Gaussian step with the exact Var[x_0 | x_t] (what ``tweedie`` and
+``learned`` estimate from the network). A second table gives how much of a fair coin's mass an error of the noise
+prediction at one step moves (``step_sensitivity``): a fitted denoiser is exact nowhere, and at the first reverse step
+of the cosine schedule, whose alpha_bar_T is 2.4e-5 with the betas clipped at 0.999, x-hat_0 is read from the noise
+prediction through a factor of 204.
 
     python benchmarks/sampler_error.py [--steps 10] [--kind cosine] [--samples 200000]
 """
@@ -42,13 +46,17 @@ def _atom_moments(x: torch.Tensor, ab: torch.Tensor, gap: float, low: float = RA
     return mean, (weights * atoms**2).sum(-1) - mean**2
 
 
-def run_chain(schedule: NoiseSchedule, moments, samples: int, adaptive: bool, seed: int = 0) -> torch.Tensor:
-    """u_0 of the reverse chain whose x-hat_0 (and, ``adaptive``, Var[x_0 | x_t]) are ``moments(x_t, ab_t)``."""
+def run_chain(schedule: NoiseSchedule, moments, samples: int, adaptive: bool, seed: int = 0,
+              error: tuple[int, float] | None = None) -> torch.Tensor:
+    """u_0 of the reverse chain whose x-hat_0 (and, ``adaptive``, Var[x_0 | x_t]) are ``moments(x_t, ab_t)``;
+    ``error=(t, e)`` adds e to the noise prediction that x-hat_0 is read from at step index t (a fitted denoiser's)."""
     generator = torch.Generator().manual_seed(seed)
     x = torch.randn(samples, dtype=torch.float64, generator=generator)
     alphas_cumprod = schedule.alphas_cumprod.double()
     for t in reversed(range(schedule.num_steps)):
         x0, x0_variance = moments(x, alphas_cumprod[t])
+        if error is not None and error[0] == t:
+            x0 = x0 - schedule.reverse_coefficients[t][1] * error[1]  # x-hat_0 = (x_t - sqrt(1 - ab) eps) / sqrt(ab)
         noise = torch.randn(samples, dtype=torch.float64, generator=generator)
         x = schedule.posterior_step(x0, x, t, noise, x0_variance if adaptive else None)
     return x
@@ -68,6 +76,14 @@ def mass_gain(schedule: NoiseSchedule, gap: float, adaptive: bool, samples: int,
     return (out[1] - out[0]) / (2 * step)
 
 
+def step_sensitivity(schedule: NoiseSchedule, gap: float, step: int, samples: int, error: float = 0.01) -> float:
+    """d(mass of the lower atom) / d(error of the noise prediction at step index ``step``) for a fair coin one ``gap``
+    apart, on common random numbers: how much of a two-atom law's mass a fitted denoiser's error at that step moves."""
+    out = [low_mass(run_chain(schedule, lambda x, ab: _atom_moments(x, ab, gap, 0.5), samples, False, error=(step, e)),
+                    gap, 0.5) for e in (-error, error)]
+    return (out[1] - out[0]) / (2 * error)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=10)
@@ -76,6 +92,7 @@ def main() -> None:
     args = parser.parse_args()
     rows = {
         "posterior (default)": (NoiseSchedule(args.steps, args.kind), False),
+        "posterior, betas clipped at 0.95": (NoiseSchedule(args.steps, args.kind, max_beta=0.95), False),
         "beta": (NoiseSchedule(args.steps, args.kind, "beta"), False),
         "ddim": (NoiseSchedule(args.steps, args.kind, "ddim"), False),
         "exact adaptive": (NoiseSchedule(args.steps, args.kind, "tweedie"), True),
@@ -97,6 +114,16 @@ def main() -> None:
             cells.append(f"{mass_gain(schedule, gap, adaptive, args.samples):.3f}")
         print(f"| {name} | " + " | ".join(cells) + " |")
     print(f"\n(truth: width ratio 1, mean error 0, rare mass {RARE:.3f}, mass gain 1)")
+    steps = [args.steps - 1 - k for k in range(min(3, args.steps))] + ([args.steps // 2] if args.steps > 6 else [])
+    print(f"\nMass of a fair coin moved per unit error of the noise prediction at one step (beta-tilde steps; step "
+          f"{args.steps} is the first reverse step):\n")
+    print("| betas clipped at | alpha_bar_T | " + " | ".join(f"step {t + 1}, gap {g}" for t in steps for g in (1.0, 3.0)) + " |")
+    print("|---" * (2 + 2 * len(steps)) + "|")
+    for max_beta in (0.999, 0.95):
+        schedule = NoiseSchedule(args.steps, args.kind, max_beta=max_beta)
+        cells = [f"{step_sensitivity(schedule, g, t, args.samples):.2f}" for t in steps for g in (1.0, 3.0)]
+        print(f"| {max_beta}{' (default)' if max_beta == 0.999 else ''} | {schedule.alphas_cumprod[-1].item():.1e} | "
+              + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ network:
 diffusion:
   steps: 10                    # paper: T
   schedule: cosine             # paper: cosine (linear and vp for the Figure 2 ablation)
+  max_beta: 0.999              # ours (Nichol & Dhariwal): clip of the betas; 0.95 conditions the first reverse step (README)
   reverse_variance: posterior  # ours (DDPM, Diffusion-QL): sigma_t^2 = beta-tilde_t; beta, learned, tweedie, ddim (README)
   time_embed_dim: 16           # ours (Diffusion-QL)
   location_head: true          # ours: the denoiser is centred on a learned location m(s, a)

@@ -102,3 +102,22 @@ def test_beta_tilde_steps_sharpen_a_near_even_two_atom_law_and_the_exact_step_do
     assert abs(exact - 1) < 0.04
     fair = bench.run_chain(NoiseSchedule(10), lambda x, ab: bench._atom_moments(x, ab, 1.0, 0.5), 100_000, False)
     assert abs(bench.low_mass(fair, 1.0, 0.5) - 0.5) < 0.01  # an even split stays even: the gain is about imbalance
+
+
+def test_the_first_reverse_step_amplifies_a_denoising_error_unless_the_betas_are_clipped_lower():
+    # With the cosine betas clipped at 0.999 (alpha_bar_T = 2.4e-5) an error of the noise prediction at the first reverse
+    # step moves ~4 of a fair coin's mass per unit (gap 3) where the same error one step later moves ~0.35; clipped at
+    # 0.95 the two are alike, and the exact denoiser's law is the same under both schedules.
+    from torchrl_vdrl import NoiseSchedule
+
+    bench = load_benchmark("sampler_error")
+    default, clipped = NoiseSchedule(10), NoiseSchedule(10, max_beta=0.95)
+    first, second = (bench.step_sensitivity(default, 3.0, t, 50_000) for t in (9, 8))
+    assert first > 3.0 and first > 8 * second > 0
+    first, second = (bench.step_sensitivity(clipped, 3.0, t, 50_000) for t in (9, 8))
+    assert 0 < first < 2 * second
+    laws = [bench.run_chain(s, lambda x, ab: bench._atom_moments(x, ab, 3.0), 50_000, False) for s in (default, clipped)]
+    assert abs(bench.low_mass(laws[0], 3.0, bench.RARE) - bench.low_mass(laws[1], 3.0, bench.RARE)) < 0.003
+    assert abs(laws[0].mean() - laws[1].mean()) < 0.01
+    with pytest.raises(ValueError, match="max_beta=1.0 is not allowed.*\\(0, 1\\)"):
+        NoiseSchedule(10, max_beta=1.0)

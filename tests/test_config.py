@@ -43,6 +43,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("eval.interval=0", "eval.interval"),
         ("checkpoint.interval=-10", "checkpoint.interval"),
         ("algo.selection=max", "algo.selection"),
+        ("diffusion.max_beta=1.0", "diffusion.max_beta"),
         ("algo.coupling=paired", "algo.coupling"),
         ("algo.denoising_coupling=paired", "algo.denoising_coupling"),
         ("diffusion.location_head=maybe", "diffusion.location_head"),
@@ -237,3 +238,16 @@ def test_sac_critic_loss_function_reaches_torchrls_sacloss(loss_function):
     assert _built_loss("algo=sac", "env=InvertedPendulum", f"algo.loss_function={loss_function}").loss_function == loss_function
     with pytest.raises(ConfigError, match="config key algo.loss_function='huber'.*must be one of"):
         validate_config(config("algo=sac", "algo.loss_function=huber"))
+
+
+def test_lower_mean_selection_needs_draws_to_compare_and_reaches_the_target():
+    with pytest.raises(ConfigError, match="selection=lower_mean .* got algo.target_samples=1, allowed: 2 or more"):
+        validate_config(config("algo.selection=lower_mean"))
+    target = _built_loss("env=InvertedPendulum", "algo.selection=lower_mean", "algo.target_samples=4").sample_selection
+    assert (target.selection, target.num_samples) == ("lower_mean", 4)
+
+
+def test_max_beta_reaches_the_critics_schedule():
+    loss = _built_loss("env=InvertedPendulum", "diffusion.max_beta=0.95")
+    assert loss.critic.schedule.max_beta == 0.95
+    assert loss.critic.schedule.betas.max().item() == pytest.approx(0.95)

@@ -102,6 +102,19 @@ def test_diffusion_curvature_uses_common_random_numbers():
     assert run.measure()["vdrl"]["curvature"] != 0.0
 
 
+def test_mean_pessimism_is_the_min_over_the_critics_of_their_sample_means():
+    """Untrained critics all sample the same law around the normaliser's mean (zero-initialised output layers). With
+    independent draws eq. 11's min of one draw each sits sigma / sqrt(pi) below the mean (sigma the sample spread), and the min of the critics'
+    16-draw means a quarter of that (their noise falls as 1 / sqrt(16)); on shared chain noise both are exactly 0."""
+    variants = {"shared": {}, "independent": {"loss": {"coupling": "independent"}}}
+    figures = PolicyEvaluation(SelfLoopChain(num_states=4), variants, num_cells=(16, 16), batch_size=32, seed=0,
+                               num_samples=16).measure()
+    assert figures["shared"]["pessimism"] == figures["shared"]["mean_pessimism"] == 0.0
+    independent = figures["independent"]
+    assert independent["pessimism"] == pytest.approx(-independent["spread"] / torch.pi**0.5, rel=0.1)
+    assert independent["mean_pessimism"] / independent["pessimism"] == pytest.approx(0.25, abs=0.06)
+
+
 def test_supervised_control_fits_the_true_q_on_the_same_batches():
     """The control regresses the true Q of each batch: its error falls far below its untrained error (which is
     about mean |Q|), and it is scored with the critics' own figures; it is a name the variants cannot take."""

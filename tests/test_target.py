@@ -179,3 +179,52 @@ def test_target_samples_average_each_critics_draws_before_the_selection(setup):
     torch.testing.assert_close(got, data["next", "reward"] + 0.99 * samples.mean(1).min(0).values)
     with pytest.raises(ValueError, match="num_samples"):
         SampleSelectionTarget(actor, critics[0], num_samples=0)
+
+
+def test_lower_mean_bootstraps_from_one_fresh_draw_of_the_critic_whose_mean_is_lower(setup):
+    """DSAC-T's twin selection: draw 0 of the critic whose mean over draws 1..K is lower, the draws coupled."""
+    critics, params, actor = setup
+    data = make_batch(64)
+    torch.manual_seed(7)
+    got = SampleSelectionTarget(actor, critics[0], selection="lower_mean", num_samples=4)(data.clone(), value_params=params)
+    torch.manual_seed(7)
+    next_action = actor(data["next"].clone())["action"]
+    draws = ensemble_sample(critics[0], params, data["next", "observation"], next_action, 5, target=True, coupling="shared")
+    lower = draws[:, 1:].mean(1).argmin(0)  # [64, 1]
+    assert 0 < lower.float().mean() < 1  # each critic is the lower one somewhere
+    chosen = torch.where(lower == 0, draws[0, 0], draws[1, 0])
+    torch.testing.assert_close(got["value_target"], data["next", "reward"] + 0.99 * chosen)
+    with pytest.raises(ValueError, match="num_samples=1, allowed: 2 or more"):
+        SampleSelectionTarget(actor, critics[0], selection="lower_mean")
+
+
+def test_lower_mean_takes_the_critics_disagreement_off_the_target_not_the_crossings_of_their_draws(setup):
+    """Over many calls the target's mean is the lower critic's mean, where eq. 11's min of single draws sits lower
+    still: it also takes the lower of two coupled draws wherever the critics' chains cross. And it keeps a single
+    draw's spread."""
+    critics, params, actor = setup
+    data = make_batch(256)
+    data["next", "reward"].zero_()
+    calls = 100
+
+    def targets(selection, num_samples):
+        module = SampleSelectionTarget(actor, critics[0], selection=selection, num_samples=num_samples)
+        torch.manual_seed(11)
+        with torch.no_grad():
+            return torch.stack([module(data.clone(), value_params=params)["value_target"] for _ in range(calls)])
+
+    def standard_error(values):  # of the mean over calls and states, from the spread over calls at each state
+        return (values.var(0).mean() / values[0].numel() / calls) ** 0.5
+
+    torch.manual_seed(12)
+    with torch.no_grad():
+        next_action = actor(data["next"].clone())["action"]
+        draws = 0.99 * ensemble_sample(critics[0], params, data["next", "observation"], next_action, 1000, target=True,
+                                       coupling="shared")
+    lower_of_means, mean_of_min = draws.mean(1).min(0).values.mean(), draws.min(0).values.mean()
+    lower_mean, sample_min, single = targets("lower_mean", 8), targets("min", 1), targets("mean", 1)
+    errors = standard_error(lower_mean), standard_error(sample_min)
+    assert lower_of_means - mean_of_min > 4 * sum(errors)  # the crossings' share is measurable here
+    assert (lower_mean.mean() - lower_of_means).abs() < 4 * errors[0]
+    assert (sample_min.mean() - mean_of_min).abs() < 4 * errors[1]
+    assert lower_mean.std(0).mean() > 0.8 * single.std(0).mean()  # no narrower than one draw of a critic

@@ -79,6 +79,8 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, key, lambda v: _number(v) and v > 0, "a number > 0")
     _check(cfg, "diffusion.steps", lambda v: _integer(v) and v >= 1, "an integer >= 1")
     _check(cfg, "diffusion.schedule", lambda v: v in SCHEDULE_KINDS, f"one of {SCHEDULE_KINDS}")
+    if "max_beta" in cfg.diffusion:  # absent from runs saved before the key existed
+        _check(cfg, "diffusion.max_beta", lambda v: _number(v) and 0 < v < 1, "a number in (0, 1)")
     if "reverse_variance" in cfg.diffusion:
         _check(cfg, "diffusion.reverse_variance", lambda v: v in REVERSE_VARIANCES, f"one of {REVERSE_VARIANCES}")
     _check(cfg, "diffusion.location_init", lambda v: v in LOCATION_INITS, f"one of {LOCATION_INITS}")
@@ -157,6 +159,9 @@ def validate_config(cfg: Any) -> None:
         for key in ("policy_delay", "target_samples", "targets_per_transition"):
             if key in cfg.algo:  # absent from runs saved before the key existed: they resume with 1
                 _check(cfg, f"algo.{key}", lambda v: _integer(v) and v >= 1, "an integer >= 1")
+        if cfg.algo.selection == "lower_mean" and cfg.algo.get("target_samples", 1) < 2:
+            raise ConfigError(f"algo.selection=lower_mean compares the target critics' means over algo.target_samples "
+                              f"draws each; got algo.target_samples={cfg.algo.get('target_samples', 1)}, allowed: 2 or more.")
     if cfg.algo.name == "td3":  # the one algorithm without an entropy temperature
         for key in ("algo.policy_noise", "algo.noise_clip", "algo.exploration_sigma"):
             _check(cfg, key, lambda v: _number(v) and v >= 0, "a number >= 0")

@@ -159,7 +159,8 @@ def make_critic(cfg: Any, env: EnvBase, device: torch.device) -> DiffusionCritic
             in_keys=["observation", "action"],
         )
     diffusion = cfg.diffusion
-    schedule = NoiseSchedule(diffusion.steps, diffusion.schedule, diffusion.get("reverse_variance", "posterior"))
+    schedule = NoiseSchedule(diffusion.steps, diffusion.schedule, diffusion.get("reverse_variance", "posterior"),
+                             max_beta=diffusion.get("max_beta", 0.999))  # absent from runs saved before the key existed
     critic = DiffusionCritic(
         DenoisingMLP(
             obs_dim,

@@ -309,11 +309,13 @@ def make_diffusion_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256), *
                         critic: dict | None = None, loss: dict | None = None) -> VDRLLoss:
     """A :class:`VDRLLoss` evaluating ``mdp.policy()`` without entropy term (the policy is fixed):
     ``denoiser`` holds :class:`DenoisingMLP` keywords, ``critic`` :class:`DiffusionCritic` keywords (plus
-    ``schedule``, ``steps`` and ``normalizer``, the :class:`ReturnNormalizer` keywords) and ``loss``
+    ``schedule``, ``steps``, ``reverse_variance`` and ``max_beta``, the :class:`NoiseSchedule`'s, and ``normalizer``, the
+    :class:`ReturnNormalizer` keywords) and ``loss``
     :class:`VDRLLoss` keywords."""
     critic = dict(critic or {})
     schedule = NoiseSchedule(
-        critic.pop("steps", 10), critic.pop("schedule", "cosine"), critic.pop("reverse_variance", "posterior")
+        critic.pop("steps", 10), critic.pop("schedule", "cosine"), critic.pop("reverse_variance", "posterior"),
+        max_beta=critic.pop("max_beta", 0.999),
     )
     normalizer = ReturnNormalizer(**critic.pop("normalizer", {}))
     denoiser = {"learned_variance": schedule.learned_variance, **(denoiser or {})}
@@ -438,7 +440,7 @@ class PolicyEvaluation:
         >>> figures["step"], sorted(figures)
         (1, ['regression', 'step', 'supervised', 'vdrl'])
         >>> sorted(figures["vdrl"])
-        ['bias', 'curvature', 'grad_error', 'mae', 'pessimism', 'relative_bias', 'residual', 'spread']
+        ['bias', 'curvature', 'grad_error', 'mae', 'mean_pessimism', 'pessimism', 'relative_bias', 'residual', 'spread']
     """
 
     def __init__(
@@ -498,7 +500,9 @@ class PolicyEvaluation:
         """Per critic: ``bias`` and ``mae`` of Q_est - Q on the grid, ``relative_bias`` (bias / mean |Q|),
         ``grad_error`` (relative error of dQ_est/da), ``curvature`` (the estimate's mean d^2/da^2 over the true
         one: 1 is right, above 1 too concave, which narrows a Gaussian actor), ``pessimism`` (E[min_i] -
-        E[mean_i] of the target critics' values at the probe's next states). Diffusion critics add ``spread``
+        E[mean_i] of the target critics' values at the probe's next states). Diffusion critics add ``mean_pessimism``
+        (the same for the critics' means, each over the ``num_samples`` coupled draws: what a selection by the lower
+        mean, ``selection="lower_mean"``, takes off; ``pessimism`` is eq. 11's min of one draw each), ``spread``
         (std of the samples at a grid point, averaged), ``residual`` (E[Z(s, a)] - E[y(s, a)] on the probe batch: how far the
         sampled mean sits from the mean of its own targets, per backup) and, where the return is random,
         ``mode_low``, ``mode_high``, ``between`` (the mass within a quarter gap of each atom, and elsewhere)
@@ -563,6 +567,7 @@ class PolicyEvaluation:
                 self.mdp, observation, action),
             "curvature": self._diffusion_curvature(loss, params, observation, action),
             "pessimism": (next_z.min(0).values - next_z.mean(0)).mean().item(),
+            "mean_pessimism": (next_z.mean(1).min(0).values - next_z.mean((0, 1))).mean().item(),
             "spread": samples.std(1).mean().item(),
             "residual": (probe_z[..., 0] - torch.stack(targets).mean(0)).mean().item(),
         }

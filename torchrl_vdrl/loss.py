@@ -96,7 +96,9 @@ class VDRLLoss(LossModule):
 
     Keyword Args:
         num_value_nets: N, the number of critics (2 in the paper).
-        selection: the target's selection rule, ``"min"`` (eq. 11), ``"mean"`` or ``"independent"``.
+        selection: the target's selection rule, ``"min"`` (eq. 11), ``"mean"``, ``"independent"`` or ``"lower_mean"``
+            (ours, after DSAC-T: one draw of the target critic whose mean over ``target_samples`` draws is lower; see
+            :class:`SampleSelectionTarget`).
         coupling: ``"shared"``: the N critics sample from the same chain noise, in the target, the actor
             loss and ``q_estimate`` (see above); ``"independent"``: separate noise per critic.
         denoising_coupling: how eq. 10's noise level t and noise epsilon are drawn for the N critics:
@@ -106,7 +108,8 @@ class VDRLLoss(LossModule):
             differs, and with it how far apart they drift, which eq. 11's minimum turns into pessimism.
         num_samples: K, return samples per critic in the actor loss.
         target_samples: draws per target critic averaged into its Z_i(s', a') before eq. 11's selection (1: the
-            paper's single sample; see :class:`SampleSelectionTarget`).
+            paper's single sample; see :class:`SampleSelectionTarget`); with ``selection="lower_mean"`` the draws
+            that estimate each critic's mean for the choice (2 or more).
         targets_per_transition: M, independent eq. 11 targets drawn for every transition (a', the target chains'
             noise, and eq. 10's t and epsilon drawn anew for each), each its own eq. 10 term, averaged. 1: the
             paper's single draw. M > 1 (ours) is the same objective -- eq. 10's expectation over the sampled

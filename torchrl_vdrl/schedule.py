@@ -5,7 +5,7 @@ diffusion baselines share; the paper's Figure 2 compares exactly these three:
 
 - ``"linear"``: beta_t evenly spaced from 1e-4 to 2e-2 (Ho et al., 2020).
 - ``"cosine"``: alpha_bar(t) = cos^2(((t / T) + s) / (1 + s) * pi / 2) with s = 0.008, betas clipped
-  at 0.999 (Nichol & Dhariwal, 2021). The paper's default.
+  at 0.999 (Nichol & Dhariwal, 2021; ``max_beta``). The paper's default.
 - ``"vp"``: the discretised variance-preserving SDE with beta_min = 0.1, beta_max = 10 (Song et al., 2021).
 
 Time indices are 0-based: index ``t`` in ``[0, T)`` stands for the paper's step ``t + 1``.
@@ -29,21 +29,22 @@ REVERSE_VARIANCES = ("posterior", "beta", "learned", "tweedie", "ddim")
 ADAPTIVE_VARIANCES = ("learned", "tweedie")
 
 
-def _betas(num_steps: int, kind: str) -> torch.Tensor:
+def _betas(num_steps: int, kind: str, max_beta: float = 0.999) -> torch.Tensor:
     t = torch.arange(1, num_steps + 1, dtype=torch.float64)
     if kind == "linear":
-        return torch.linspace(1e-4, 2e-2, num_steps, dtype=torch.float64)
-    if kind == "cosine":
+        betas = torch.linspace(1e-4, 2e-2, num_steps, dtype=torch.float64)
+    elif kind == "cosine":
         s = 0.008
         x = torch.arange(num_steps + 1, dtype=torch.float64) / num_steps
         alpha_bar = torch.cos((x + s) / (1 + s) * math.pi / 2) ** 2
         alpha_bar = alpha_bar / alpha_bar[0]
-        return (1 - alpha_bar[1:] / alpha_bar[:-1]).clamp(0.0, 0.999)
-    if kind == "vp":
+        betas = 1 - alpha_bar[1:] / alpha_bar[:-1]
+    elif kind == "vp":
         b_min, b_max = 0.1, 10.0
-        alpha = torch.exp(-b_min / num_steps - 0.5 * (b_max - b_min) * (2 * t - 1) / num_steps**2)
-        return 1 - alpha
-    raise ValueError(f"Unknown noise schedule kind {kind!r}; allowed kinds are {SCHEDULE_KINDS}.")
+        betas = 1 - torch.exp(-b_min / num_steps - 0.5 * (b_max - b_min) * (2 * t - 1) / num_steps**2)
+    else:
+        raise ValueError(f"Unknown noise schedule kind {kind!r}; allowed kinds are {SCHEDULE_KINDS}.")
+    return betas.clamp(0.0, max_beta)
 
 
 class NoiseSchedule(nn.Module):
@@ -76,6 +77,15 @@ class NoiseSchedule(nn.Module):
     Args:
         num_steps: the number of diffusion steps T (the paper uses 10). Must be >= 1.
         kind: ``"linear"``, ``"cosine"`` (default, the paper's choice) or ``"vp"``.
+        reverse_variance: sigma_t^2 of the reverse steps (above).
+        max_beta: the clip of the betas, in (0, 1): 0.999, Nichol & Dhariwal's for the cosine schedule, by default (the
+            linear and vp schedules' betas stay below it at T = 10). For the cosine schedule at T = 10 it sets the last beta and so alpha_bar_T = 2.4e-5: the first reverse step then reads x-hat_0 from the noise
+            prediction through sqrt((1 - alpha_bar_T) / alpha_bar_T) = 204, and its mean moves by 32 of its standard
+            deviations per unit error of eps_theta, where every other step's moves by 1-2. With an exact denoiser the
+            chain's law is the same at 0.95 (x_T's prior still N(0, 1) to within sqrt(alpha_bar_T) = 0.035 of the noised
+            data's mean), but a fitted one's error at that step shifts the mass between the modes of a return law
+            7-12 times as much as the same error at any other step at 0.999, at most 1.6 times at 0.95
+            (``benchmarks/sampler_error.py``).
 
     Examples:
         >>> schedule = NoiseSchedule(10, "cosine")
@@ -85,15 +95,19 @@ class NoiseSchedule(nn.Module):
         True
     """
 
-    def __init__(self, num_steps: int = 10, kind: str = "cosine", reverse_variance: str = "posterior") -> None:
+    def __init__(self, num_steps: int = 10, kind: str = "cosine", reverse_variance: str = "posterior",
+                 max_beta: float = 0.999) -> None:
         super().__init__()
         check_count("num_steps", num_steps)
+        if not 0 < max_beta < 1:
+            raise ValueError(f"max_beta={max_beta!r} is not allowed: the betas' clip must lie in (0, 1) (0.999 by default).")
         if kind not in SCHEDULE_KINDS:
             raise ValueError(f"Unknown noise schedule kind {kind!r}; allowed kinds are {SCHEDULE_KINDS}.")
         if reverse_variance not in REVERSE_VARIANCES:
             raise ValueError(f"Unknown reverse_variance {reverse_variance!r}; allowed are {REVERSE_VARIANCES}.")
         self.num_steps = num_steps
         self.kind = kind
+        self.max_beta = max_beta
         self.reverse_variance = reverse_variance
         self.learned_variance = reverse_variance == "learned"
         # sigma_t from Var[x_0 | x_t] per element (learned or tweedie) rather than a constant per step
@@ -102,7 +116,7 @@ class NoiseSchedule(nn.Module):
         # and DDIM's chain adds none at all (x_T alone).
         self.noise_draws = num_steps + 1 if self.adaptive_variance else 1 if reverse_variance == "ddim" else num_steps
 
-        betas = _betas(num_steps, kind)
+        betas = _betas(num_steps, kind, max_beta)
         alphas = 1 - betas
         alphas_cumprod = torch.cumprod(alphas, 0)
         alphas_cumprod_prev = torch.cat([alphas_cumprod.new_ones(1), alphas_cumprod[:-1]])
@@ -218,4 +232,5 @@ class NoiseSchedule(nn.Module):
         return mean if sigma == 0.0 else mean.add_(noise, alpha=sigma)
 
     def extra_repr(self) -> str:
-        return f"num_steps={self.num_steps}, kind={self.kind!r}, reverse_variance={self.reverse_variance!r}"
+        return (f"num_steps={self.num_steps}, kind={self.kind!r}, reverse_variance={self.reverse_variance!r}, "
+                f"max_beta={self.max_beta}")

@@ -24,7 +24,7 @@ from .denoiser import has_location_head
 from .ensemble import check_coupling, ensemble_location, ensemble_sample
 from .policy import sample_action
 
-SELECTION_RULES = ("min", "mean", "independent")
+SELECTION_RULES = ("min", "mean", "independent", "lower_mean")
 # What the location regression fits: eq. 11's sampled target, or its expected-value counterpart (DSAC-T)
 LOCATION_TARGETS = ("sampled", "expected")
 TARGET_POLICIES = ("target", "online")  # where a' comes from: the Polyak target policy (Algorithm 1), or the current one
@@ -42,7 +42,13 @@ class SampleSelectionTarget(TensorDictModuleBase):
     Keyword Args:
         selection: ``"min"`` (the paper): the lower of the N target samples; ``"mean"``: their average
             (an ablation without sample selection); ``"independent"``: each critic bootstraps from its
-            own target sample, written with shape ``[*batch, N, 1]``.
+            own target sample, written with shape ``[*batch, N, 1]``; ``"lower_mean"`` (ours, after DSAC-T's twin
+            value distributions, which bootstrap from the distribution whose mean is lower): one draw of the target
+            critic whose mean at (s', a') is the lower, each critic's mean estimated from ``num_samples`` further draws
+            on the same chain noise. The min of single samples also selects against the places where two coupled
+            chains cross (one critic lower on some noise draws, the other on others), so it takes more off the target
+            than the critics' disagreement about their means; this rule takes only the latter, and the target is still
+            an exact draw of one critic, independent of the draws that chose it.
         coupling: ``"shared"`` (ours): the N target critics draw their samples from the same chain noise,
             so that the minimum selects against their disagreement, not against the return's spread;
             ``"independent"``: separate noise per critic. The paper does not say which; see
@@ -50,6 +56,8 @@ class SampleSelectionTarget(TensorDictModuleBase):
         num_samples: K, the draws of each target critic whose mean stands for its Z_i(s', a') (1, eq. 11: one
             sample each). K > 1 is ours, an ablation: the target's noise from the critics' own spread falls as
             1 / sqrt(K), and with it the distribution the critic learns narrows toward the reward's randomness.
+            With ``"lower_mean"`` the K draws only choose the critic (K >= 2, else ``ValueError``), and the target
+            is one more draw of it, so the distribution the critic learns keeps its width.
         value_estimator: the TorchRL estimator that discounts; defaults to TD(0) with gamma = 0.99.
         action_key, value_key, value_target_key: tensordict keys. ``value_key`` is where the
             selected next-state value is handed to the estimator.
@@ -100,6 +108,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
         check_coupling(coupling)
         self.coupling = coupling
         check_count("num_samples", num_samples)
+        if selection == "lower_mean" and num_samples < 2:
+            raise ValueError(f"selection='lower_mean' compares the critics' means over num_samples draws each; got "
+                             f"num_samples={num_samples}, allowed: 2 or more (VDRLLoss's target_samples).")
         self.num_samples = num_samples
         self.actor_network = actor_network
         self.value_network = value_network
@@ -119,8 +130,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
         return [("next", key) for key in next_keys] + [keys.steps_to_next_obs]
 
     def select(self, next_samples: torch.Tensor) -> torch.Tensor:
-        """Applies the selection rule to ``[N, *batch, 1]`` samples (eq. 11 for ``"min"``)."""
-        if self.selection == "min":
+        """Applies the selection rule to ``[N, *batch, 1]`` values (eq. 11 for ``"min"``). On values that are the
+        critics' means (their locations) ``"lower_mean"`` is their minimum: the mean of the critic it selects."""
+        if self.selection in ("min", "lower_mean"):
             return next_samples.min(0).values
         if self.selection == "mean":
             return next_samples.mean(0)
@@ -151,11 +163,19 @@ class SampleSelectionTarget(TensorDictModuleBase):
         with params_context:
             next_action, next_log_prob = sample_action(self.actor_network, next_td, self.action_key, with_log_prob=alpha is not None)
         next_observation = tensordict.get(("next", self.value_network.in_keys[0]))
-        next_samples = ensemble_sample(
-            self.value_network, value_params, next_observation, next_action, self.num_samples,
+        lower_mean = self.selection == "lower_mean"
+        draws = ensemble_sample(
+            self.value_network, value_params, next_observation, next_action, self.num_samples + lower_mean,
             target=self.target_statistics, coupling=self.coupling, randomness=randomness,
-        ).mean(1)  # [N, *batch, 1]: one draw per critic (eq. 11), or the mean of num_samples
-        next_values = {self.value_target_key: self.select(next_samples)}  # Eq. 11: sample selection
+        )  # [N, K, *batch, 1]
+        if lower_mean:
+            # DSAC-T's twin selection: draw 0 of the critic whose mean over the other K draws is lower.
+            chosen = draws[:, 1:].mean(1).argmin(0, keepdim=True)  # [1, *batch, 1]
+            next_value = draws[:, 0].gather(0, chosen)[0]
+        else:
+            # Eq. 11: sample selection, over one draw per critic (or the mean of num_samples)
+            next_value = self.select(draws.mean(1))
+        next_values = {self.value_target_key: next_value}
         if self.location_target_key is not None:
             # The same rule on the means the target critics' samples centre on: a bootstrap without return noise.
             next_values[self.location_target_key] = self.select(ensemble_location(

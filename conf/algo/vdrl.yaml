@@ -1,11 +1,11 @@
 # VDRLLoss options (see torchrl_vdrl/loss.py); "paper" marks the paper's choice, the rest are ours.
 name: vdrl
 num_value_nets: 2      # paper: double value diffusion
-selection: min         # paper: eq. 11 sample selection (mean | independent for ablations)
+selection: min         # paper: eq. 11 sample selection (mean | independent | lower_mean for ablations)
 coupling: shared       # ours: the critics' samples share their chain noise (independent: separate draws)
 denoising_coupling: independent  # ours: eq. 10's (t, epsilon) drawn per critic (shared: one draw for all, an ablation)
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
-target_samples: 1      # paper: one sample per target critic in eq. 11 (K > 1: their mean, an ablation)
+target_samples: 1      # paper: one sample per target critic in eq. 11 (K > 1: their mean, an ablation; lower_mean: the draws that choose)
 targets_per_transition: 1  # paper: one eq. 11 target per transition (M > 1: M targets, each its own eq. 10 term)
 actor_value: samples   # paper: eq. 13 maximises the chain's return samples (location: the critics' m(s, a), an ablation)
 actor_critics: online  # ours (SAC, DSAC-T): eq. 13 differentiates the critics (target: their Polyak copies, as eq. 13 prints)
