@@ -130,8 +130,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
         return [("next", key) for key in next_keys] + [keys.steps_to_next_obs]
 
     def select(self, next_samples: torch.Tensor) -> torch.Tensor:
-        """Applies the selection rule to ``[N, *batch, 1]`` values (eq. 11 for ``"min"``). On values that are the
-        critics' means (their locations) ``"lower_mean"`` is their minimum: the mean of the critic it selects."""
+        """Applies the selection rule to ``[N, *batch, 1]`` values (eq. 11 for ``"min"``). ``"lower_mean"`` chooses
+        between draws in :meth:`forward`; on the locations of the expected-value target it takes their minimum, as
+        ``"min"`` does."""
         if self.selection in ("min", "lower_mean"):
             return next_samples.min(0).values
         if self.selection == "mean":
@@ -164,8 +165,9 @@ class SampleSelectionTarget(TensorDictModuleBase):
             next_action, next_log_prob = sample_action(self.actor_network, next_td, self.action_key, with_log_prob=alpha is not None)
         next_observation = tensordict.get(("next", self.value_network.in_keys[0]))
         lower_mean = self.selection == "lower_mean"
+        draws_per_critic = self.num_samples + 1 if lower_mean else self.num_samples  # the target's own draw and K
         draws = ensemble_sample(
-            self.value_network, value_params, next_observation, next_action, self.num_samples + lower_mean,
+            self.value_network, value_params, next_observation, next_action, draws_per_critic,
             target=self.target_statistics, coupling=self.coupling, randomness=randomness,
         )  # [N, K, *batch, 1]
         if lower_mean:
