@@ -11,8 +11,8 @@ nets) are trained through their real value losses on the *same* batches of off-p
 fixed policy, beside a supervised control (the same MLP regressed on the true Q of each batch). Printed and plotted
 over updates: the bias and mean absolute error of Q_est on a grid, the per-backup residual E[Z(s, a)] - E[y(s, a)],
 the sample spread, the action-gradient error, the curvature in a against the true one (what sets a Gaussian actor's
-width), the min-of-samples pessimism E[min] - E[mean] of the targets (and of the critics' means), and, on the coin chain, the mass at each of the
-two true return atoms. At the end, every figure is checked against the targets of
+width), the min-of-samples pessimism E[min] - E[mean] of the targets (and of the critics' means), and, on the coin
+chain, the mass at each of the two true return atoms. At the end, every figure is checked against the targets of
 issue #10 (``TARGETS`` below). Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
 ``<out>/report.md`` and ``<out>/*.png``.
 """

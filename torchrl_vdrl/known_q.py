@@ -309,9 +309,8 @@ def make_diffusion_loss(mdp: KnownQMDP, num_cells: Sequence[int] = (256, 256), *
                         critic: dict | None = None, loss: dict | None = None) -> VDRLLoss:
     """A :class:`VDRLLoss` evaluating ``mdp.policy()`` without entropy term (the policy is fixed):
     ``denoiser`` holds :class:`DenoisingMLP` keywords, ``critic`` :class:`DiffusionCritic` keywords (plus
-    ``schedule``, ``steps``, ``reverse_variance`` and ``max_beta``, the :class:`NoiseSchedule`'s, and ``normalizer``, the
-    :class:`ReturnNormalizer` keywords) and ``loss``
-    :class:`VDRLLoss` keywords."""
+    ``schedule``, ``steps``, ``reverse_variance`` and ``max_beta``, the :class:`NoiseSchedule`'s, and
+    ``normalizer``, the :class:`ReturnNormalizer` keywords) and ``loss`` :class:`VDRLLoss` keywords."""
     critic = dict(critic or {})
     schedule = NoiseSchedule(
         critic.pop("steps", 10), critic.pop("schedule", "cosine"), critic.pop("reverse_variance", "posterior"),

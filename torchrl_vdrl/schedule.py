@@ -79,8 +79,8 @@ class NoiseSchedule(nn.Module):
         kind: ``"linear"``, ``"cosine"`` (default, the paper's choice) or ``"vp"``.
         reverse_variance: sigma_t^2 of the reverse steps (above).
         max_beta: the clip of the betas, in (0, 1): 0.999, Nichol & Dhariwal's for the cosine schedule, by default (the
-            linear and vp schedules' betas stay below it at T = 10). For the cosine schedule at T = 10 it sets the last beta and so alpha_bar_T = 2.4e-5: the first reverse step then reads x-hat_0 from the noise
-            prediction through sqrt((1 - alpha_bar_T) / alpha_bar_T) = 204, and its mean moves by 32 of its standard
+            linear and vp schedules' betas stay below it at T = 10). For the cosine schedule at T = 10 it sets the last
+            beta and so alpha_bar_T = 2.4e-5: the first reverse step then reads x-hat_0 from the noise prediction through sqrt((1 - alpha_bar_T) / alpha_bar_T) = 204, and its mean moves by 32 of its standard
             deviations per unit error of eps_theta, where every other step's moves by 1-2. With an exact denoiser the
             chain's law is the same at 0.95 (x_T's prior still N(0, 1) to within sqrt(alpha_bar_T) = 0.035 of the noised
             data's mean), but a fitted one's error at that step shifts the mass between the modes of a return law
