@@ -66,6 +66,7 @@ VARIANTS = {
     "lower_mean4": {"loss": {"selection": "lower_mean", "target_samples": 4}},
     "lower_mean8": {"loss": {"selection": "lower_mean", "target_samples": 8}},
     "denoise_shared": {"loss": {"denoising_coupling": "shared"}},  # eq. 10's (t, epsilon) shared by the critics
+    "antithetic": {"loss": {"antithetic_noise": True}},  # eq. 10's epsilon paired with -epsilon (antithetic variates)
     "no_location": {"denoiser": {"location_head": False}},  # the denoiser without its location m(s, a)
     "independent": {"loss": {"coupling": "independent"}},  # separate chain noise per critic
     "previous": {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}},  # before issue #10

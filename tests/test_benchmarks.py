@@ -121,3 +121,21 @@ def test_the_first_reverse_step_amplifies_a_denoising_error_unless_the_betas_are
     assert abs(laws[0].mean() - laws[1].mean()) < 0.01
     with pytest.raises(ValueError, match="max_beta=1.0 is not allowed.*\\(0, 1\\)"):
         NoiseSchedule(10, max_beta=1.0)
+
+
+def test_denoising_noise_benchmark_measures_less_gradient_noise_with_antithetic_pairs():
+    # The benchmark's own figure on a fresh known-Q critic and a batch of true returns: antithetic pairs well below
+    # the half that two independent draws reach, and the three ways of drawing give losses of one scale.
+    from torchrl_vdrl.known_q import MDPS, make_diffusion_loss
+
+    bench = load_benchmark("denoising_noise")
+    mdp = MDPS["linear_quadratic"]()
+    torch.manual_seed(0)
+    loss = make_diffusion_loss(mdp, (32, 32))
+    batch = mdp.sample(bench.BATCH)
+    target = bench._true_returns(mdp, batch["observation"], batch["action"])
+    loss.critic.normalizer.update_(target)
+    args = (loss.critic, loss.value_network_params, batch["observation"], batch["action"], target)
+    noise = {draw: bench.gradient_noise(*args, draw, repeats=32) for draw in bench.DRAWS}
+    assert noise["antithetic"] < 0.35 * noise["plain"]
+    assert 0.3 * noise["plain"] < noise["two independent"] < 0.8 * noise["plain"]

@@ -46,6 +46,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.max_beta=1.0", "diffusion.max_beta"),
         ("algo.coupling=paired", "algo.coupling"),
         ("algo.denoising_coupling=paired", "algo.denoising_coupling"),
+        ("algo.antithetic_noise=2", "algo.antithetic_noise"),
         ("diffusion.location_head=maybe", "diffusion.location_head"),
         ("diffusion.location_regression=-0.5", "diffusion.location_regression"),
         ("diffusion.location_regression=[1]", "diffusion.location_regression"),
@@ -224,6 +225,11 @@ def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
 def test_denoising_coupling_reaches_the_loss():
     assert _built_loss("env=InvertedPendulum").denoising_coupling == "independent"
     assert _built_loss("env=InvertedPendulum", "algo.denoising_coupling=shared").denoising_coupling == "shared"
+
+
+def test_antithetic_noise_reaches_the_loss():
+    assert _built_loss("env=InvertedPendulum").antithetic_noise is False
+    assert _built_loss("env=InvertedPendulum", "algo.antithetic_noise=true").antithetic_noise is True
 
 
 def test_ddim_reverse_variance_reaches_the_critics_schedule():

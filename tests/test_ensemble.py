@@ -178,6 +178,50 @@ def test_shared_denoising_coupling_deals_every_member_the_same_noise_level_and_n
         ensemble_denoising_loss(critic, same, obs, act, y, coupling="paired")
 
 
+@pytest.mark.parametrize("reference", [False, True])
+def test_antithetic_noise_scores_each_draw_at_plus_and_minus_epsilon(reference):
+    """antithetic=True averages eq. 10 at (t, epsilon) and at (t, -epsilon): one draw of each, the same t for both."""
+    critic, params = _members()
+    obs, act, y = torch.randn(6, 3), torch.randn(6, 2), torch.randn(6, 1) * 20 + 100
+    t, noise = torch.randint(0, critic.num_steps, (3, 6)), torch.randn(3, 6, 1)
+    plus, minus = (ensemble_denoising_loss(critic, params, obs, act, y, t=t, noise=sign * noise, reference=reference)
+                   for sign in (1, -1))
+    assert (plus - minus).abs().max() > 1e-3  # the two halves differ, so their mean is neither
+    pair = ensemble_denoising_loss(critic, params, obs, act, y, t=t, noise=noise, antithetic=True, reference=reference)
+    torch.testing.assert_close(pair, 0.5 * (plus + minus), rtol=1e-6, atol=1e-6)
+    torch.manual_seed(3)
+    drawn = ensemble_denoising_loss(critic, params, obs, act, y, antithetic=True, reference=reference)
+    torch.manual_seed(3)  # the function's own draw, by hand in its order (t, then epsilon)
+    t, noise = torch.randint(0, critic.num_steps, (3, 6)), torch.randn(3, 6, 1)
+    by_hand = [ensemble_denoising_loss(critic, params, obs, act, y, t=t, noise=sign * noise, reference=reference)
+               for sign in (1, -1)]
+    torch.testing.assert_close(drawn, 0.5 * (by_hand[0] + by_hand[1]), rtol=1e-6, atol=1e-6)
+
+
+def test_antithetic_noise_keeps_eq_10s_mean_and_cuts_its_gradient_noise():
+    """Over 100 draws of (t, epsilon) on fixed targets the antithetic loss has eq. 10's mean (within 4 standard errors)
+    and its gradient's variance is a quarter of a plain draw's, well below the half that two independent draws
+    would give: the pair cancels the part of the gradient that is odd in epsilon."""
+    critic, params = _members()
+    obs, act, y = torch.randn(64, 3), torch.randn(64, 2), torch.randn(64, 1) * 20 + 100
+    leaves = _leaves(params)
+
+    def draws(antithetic):
+        values, grads = [], []
+        for _ in range(100):
+            value = ensemble_denoising_loss(critic, params, obs, act, y, antithetic=antithetic).mean()
+            grads.append(torch.cat([g.flatten() for g in torch.autograd.grad(value, leaves)]))
+            values.append(value.detach())
+        values, grads = torch.stack(values), torch.stack(grads)
+        return values.mean(), values.var() / len(values), (grads - grads.mean(0)).square().sum(1).mean()
+
+    torch.manual_seed(0)
+    plain_mean, plain_var_of_mean, plain_noise = draws(False)
+    pair_mean, pair_var_of_mean, pair_noise = draws(True)
+    assert (pair_mean - plain_mean).abs() < 4 * (plain_var_of_mean + pair_var_of_mean).sqrt()
+    assert pair_noise < 0.35 * plain_noise
+
+
 @pytest.mark.parametrize("denoising_coupling", ["shared", "independent"])
 def test_vdrl_loss_passes_its_denoising_coupling_to_eq_10(denoising_coupling):
     """Two identical critics get identical eq. 10 gradients exactly when their (t, epsilon) are shared."""
@@ -196,3 +240,22 @@ def test_vdrl_loss_passes_its_denoising_coupling_to_eq_10(denoising_coupling):
         assert max(differences) > 1e-4
     with pytest.raises(ValueError, match="denoising_coupling 'paired'"):
         VDRLLoss(make_tanh_actor(3, 2), critic, denoising_coupling="paired")
+
+
+def test_vdrl_loss_passes_antithetic_noise_to_eq_10(monkeypatch):
+    """The loss's switch reaches eq. 10's call (off by default), and a value other than a bool is refused."""
+    import torchrl_vdrl.loss as loss_module
+
+    seen = []
+
+    def recording(*args, antithetic=False, **kwargs):
+        seen.append(antithetic)
+        return ensemble_denoising_loss(*args, antithetic=antithetic, **kwargs)
+
+    monkeypatch.setattr(loss_module, "ensemble_denoising_loss", recording)
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(4))
+    for antithetic in (False, True):
+        VDRLLoss(make_tanh_actor(3, 2), critic, antithetic_noise=antithetic).value_loss(make_batch(8, 3, 2))
+    assert seen == [False, True]
+    with pytest.raises(ValueError, match="antithetic_noise must be True or False, got 'yes'"):
+        VDRLLoss(make_tanh_actor(3, 2), critic, antithetic_noise="yes")

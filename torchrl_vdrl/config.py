@@ -127,6 +127,8 @@ def validate_config(cfg: Any) -> None:
         _check(cfg, "algo.coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
         if "denoising_coupling" in cfg.algo:  # absent from runs saved before the key existed
             _check(cfg, "algo.denoising_coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
+        if "antithetic_noise" in cfg.algo:  # absent from runs saved before the key existed
+            _check(cfg, "algo.antithetic_noise", lambda v: isinstance(v, bool), "true or false")
         _check(cfg, "algo.num_samples", lambda v: _integer(v) and v >= 1, "an integer >= 1")
         _check(cfg, "algo.entropy", lambda v: isinstance(v, bool), "true or false")
         if "target_policy" in cfg.algo:

@@ -224,6 +224,7 @@ def ensemble_denoising_loss(
     t: torch.Tensor | None = None,
     noise: torch.Tensor | None = None,
     coupling: str = "independent",
+    antithetic: bool = False,
     reference: bool = False,
     randomness: str = "error",
 ) -> torch.Tensor:
@@ -236,8 +237,12 @@ def ensemble_denoising_loss(
     (:meth:`DiffusionCritic.centre`), on ``target_clip_side``. ``t`` (``[N, *batch]``) and ``noise``
     (``[N, *batch, 1]``) are drawn when ``None``: one draw per member, or with ``coupling="shared"`` one draw for all
     (common random numbers: the members' stochastic gradients then differ by their weights alone, not by which
-    noise level and noise each was dealt). The normaliser is left untouched: update it once, outside, with
-    :meth:`ReturnNormalizer.update_`. ``randomness``: as for :func:`ensemble_sample`.
+    noise level and noise each was dealt). ``antithetic=True`` scores every (t, epsilon) twice, with epsilon and with
+    -epsilon, and averages the two terms: the same expectation as eq. 10 (-epsilon is as standard normal as epsilon),
+    with the part of each pair's gradient that is odd in epsilon cancelled (all of it, for a noise prediction linear
+    in x_t such as its N(0, 1) prior; ``tests/test_ensemble.py`` measures the variance). The normaliser is
+    left untouched: update it once, outside, with :meth:`ReturnNormalizer.update_`. ``randomness``: as for
+    :func:`ensemble_sample`.
     """
     check_coupling(coupling, "denoising coupling")
     n = params.batch_size[0]
@@ -247,6 +252,16 @@ def ensemble_denoising_loss(
         t = torch.randint(0, critic.num_steps, (members, *batch), device=observation.device).expand(n, *batch)
     if noise is None:
         noise = torch.randn(members, *batch, 1, device=observation.device, dtype=observation.dtype).expand(n, *batch, 1)
+    if antithetic:
+        def scored(pair_noise: torch.Tensor) -> torch.Tensor:
+            return ensemble_denoising_loss(
+                critic, params, observation, action, target_return, per_member_targets=per_member_targets,
+                location_target=location_target, target_clip=target_clip, clip_anchor=clip_anchor,
+                target_clip_side=target_clip_side, t=t, noise=pair_noise, coupling=coupling, reference=reference,
+                randomness=randomness,
+            )
+
+        return 0.5 * (scored(noise) + scored(-noise))
     if not per_member_targets:
         target_return = target_return.expand(n, *target_return.shape)
         if location_target is not None:

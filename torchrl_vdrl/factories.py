@@ -208,6 +208,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         selection=algo.selection,
         coupling=algo.coupling,
         denoising_coupling=algo.get("denoising_coupling", "independent"),  # absent from runs saved before the key
+        antithetic_noise=algo.get("antithetic_noise", False),  # absent from runs saved before the key existed
         num_samples=algo.num_samples,
         target_samples=algo.get("target_samples", 1),  # absent from runs saved before the key existed
         targets_per_transition=algo.get("targets_per_transition", 1),

@@ -106,6 +106,11 @@ class VDRLLoss(LossModule):
             (ours, an ablation: one draw for all, common random numbers, so that the critics' stochastic gradients
             differ by their weights alone). Each critic's loss is eq. 10 either way; only the critics' joint noise
             differs, and with it how far apart they drift, which eq. 11's minimum turns into pessimism.
+        antithetic_noise: ours (off by default): eq. 10 scores each draw (t, epsilon) twice, with epsilon and -epsilon,
+            and averages the pair (antithetic variates, see :func:`ensemble_denoising_loss`). The same objective, eq.
+            10's expectation, with less gradient noise: the noise term that eq. 10's gradient carries even where the
+            critic fits its targets exactly cancels within each pair, so Adam's normalised steps move the fit faster
+            while it is far from its targets. Costs a second denoiser pass of eq. 10 (not of the reverse chains).
         num_samples: K, return samples per critic in the actor loss.
         target_samples: draws per target critic averaged into its Z_i(s', a') before eq. 11's selection (1: the
             paper's single sample; see :class:`SampleSelectionTarget`); with ``selection="lower_mean"`` the draws
@@ -230,6 +235,7 @@ class VDRLLoss(LossModule):
         selection: str = "min",
         coupling: str = "shared",
         denoising_coupling: str = "independent",
+        antithetic_noise: bool = False,
         num_samples: int = 1,
         target_samples: int = 1,
         targets_per_transition: int = 1,
@@ -265,6 +271,8 @@ class VDRLLoss(LossModule):
             raise ValueError(f"Unknown actor_value {actor_value!r}; allowed are {ACTOR_VALUES}.")
         check_coupling(coupling)
         check_coupling(denoising_coupling, "denoising_coupling")
+        if not isinstance(antithetic_noise, bool):
+            raise ValueError(f"antithetic_noise must be True or False, got {antithetic_noise!r}.")
         critics = self._ensemble_members(value_network, num_value_nets)
         if actor_value == "location" and not has_location_head(critics[0].denoiser):
             raise ValueError("actor_value='location' needs a denoiser with a location head (location_head=True).")
@@ -297,6 +305,7 @@ class VDRLLoss(LossModule):
         self.location_target = location_target
         self.coupling = coupling
         self.denoising_coupling = denoising_coupling
+        self.antithetic_noise = antithetic_noise
         self.num_value_nets = num_value_nets
         self.num_samples = num_samples
         self.targets_per_transition = targets_per_transition
@@ -546,7 +555,8 @@ class VDRLLoss(LossModule):
         loss = ensemble_denoising_loss(
             self.critic, self.value_network_params, *scored_inputs, target, per_member_targets=independent,
             location_target=location_target, target_clip=self.target_clip, clip_anchor=clip_anchor,
-            target_clip_side=self.target_clip_side, coupling=self.denoising_coupling, randomness=self.vmap_randomness,
+            target_clip_side=self.target_clip_side, coupling=self.denoising_coupling, antithetic=self.antithetic_noise,
+            randomness=self.vmap_randomness,
         ).sum(0)
         if draws > 1:
             # The M-sample estimate of eq. 10's expectation over the target, per transition.

@@ -4,6 +4,7 @@ num_value_nets: 2      # paper: double value diffusion
 selection: min         # paper: eq. 11 sample selection (mean | independent | lower_mean for ablations)
 coupling: shared       # ours: the critics' samples share their chain noise (independent: separate draws)
 denoising_coupling: independent  # ours: eq. 10's (t, epsilon) drawn per critic (shared: one draw for all, an ablation)
+antithetic_noise: false  # ours: eq. 10 scores each (t, epsilon) also at -epsilon (antithetic pairs: same objective, less gradient noise)
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
 target_samples: 1      # paper: one sample per target critic in eq. 11 (K > 1: their mean, an ablation; lower_mean: the draws that choose)
 targets_per_transition: 1  # paper: one eq. 11 target per transition (M > 1: M targets, each its own eq. 10 term)
