@@ -43,21 +43,17 @@ def _true_returns(mdp: KnownQMDP, observation: torch.Tensor, action: torch.Tenso
 
 
 def _loss(critic, params, observation, action, target, draw: str) -> torch.Tensor:
+    """Eq. 10 on one batch, summed over the critics, with its noise drawn one of the ``DRAWS`` ways."""
     n = params.batch_size[0]
 
-    def noise():
-        return torch.randint(0, critic.num_steps, (n, BATCH)), torch.randn(n, BATCH, 1)
-
-    t, eps = noise()
-    if draw == "plain":
-        return ensemble_denoising_loss(critic, params, observation, action, target, t=t, noise=eps).sum(0).mean()
-    if draw == "antithetic":
+    def eq10(antithetic: bool = False) -> torch.Tensor:
+        t, eps = torch.randint(0, critic.num_steps, (n, BATCH)), torch.randn(n, BATCH, 1)
         return ensemble_denoising_loss(critic, params, observation, action, target, t=t, noise=eps,
-                                       antithetic=True).sum(0).mean()
-    second_t, second_eps = noise()
-    return 0.5 * (ensemble_denoising_loss(critic, params, observation, action, target, t=t, noise=eps)
-                  + ensemble_denoising_loss(critic, params, observation, action, target, t=second_t,
-                                            noise=second_eps)).sum(0).mean()
+                                       antithetic=antithetic).sum(0).mean()
+
+    if draw == "two independent":
+        return 0.5 * (eq10() + eq10())
+    return eq10(antithetic=draw == "antithetic")
 
 
 def gradient_noise(critic, params, observation, action, target, draw: str, repeats: int = 48) -> float:
