@@ -179,9 +179,12 @@ def test_shared_denoising_coupling_deals_every_member_the_same_noise_level_and_n
 
 
 @pytest.mark.parametrize("reference", [False, True])
-def test_antithetic_noise_scores_each_draw_at_plus_and_minus_epsilon(reference):
-    """antithetic=True averages eq. 10 at (t, epsilon) and at (t, -epsilon): one draw of each, the same t for both."""
-    critic, params = _members()
+@pytest.mark.parametrize("variance", ["posterior", "learned"])
+def test_antithetic_noise_scores_each_draw_at_plus_and_minus_epsilon(reference, variance):
+    """antithetic=True averages eq. 10 at (t, epsilon) and at (t, -epsilon): one draw of each, the same t for both
+    (the fast path scores the pair in one pass; with a variance output and a location regression too)."""
+    critic, params = _members(variance=variance)
+    critic.location_regression = 1.0 if variance == "learned" else 0.0
     obs, act, y = torch.randn(6, 3), torch.randn(6, 2), torch.randn(6, 1) * 20 + 100
     t, noise = torch.randint(0, critic.num_steps, (3, 6)), torch.randn(3, 6, 1)
     plus, minus = (ensemble_denoising_loss(critic, params, obs, act, y, t=t, noise=sign * noise, reference=reference)

@@ -252,7 +252,8 @@ def ensemble_denoising_loss(
         t = torch.randint(0, critic.num_steps, (members, *batch), device=observation.device).expand(n, *batch)
     if noise is None:
         noise = torch.randn(members, *batch, 1, device=observation.device, dtype=observation.dtype).expand(n, *batch, 1)
-    if antithetic:
+    fast = not reference and isinstance(critic.denoiser, DenoisingMLP)
+    if antithetic and not fast:  # the reference path scores the pair as two calls
         def scored(pair_noise: torch.Tensor) -> torch.Tensor:
             return ensemble_denoising_loss(
                 critic, params, observation, action, target_return, per_member_targets=per_member_targets,
@@ -266,7 +267,7 @@ def ensemble_denoising_loss(
         target_return = target_return.expand(n, *target_return.shape)
         if location_target is not None:
             location_target = location_target.expand(n, *location_target.shape)
-    if reference or not isinstance(critic.denoiser, DenoisingMLP):
+    if not fast:
 
         def member(member_params, member_target, member_location_target, member_anchor, member_t, member_noise):
             with member_params.to_module(critic.denoiser, preserve_module_state=False):
@@ -298,10 +299,12 @@ def ensemble_denoising_loss(
                                    target_clip_side)
     flat_t = t.reshape(n, 1, -1, 1)
     flat_noise = noise.reshape(n, 1, -1, 1)
+    if antithetic:  # the pair side by side along the sample dim: one pass of m(s, a), the condition and t's features
+        flat_noise = torch.cat([flat_noise, -flat_noise], 1)
     x_t = critic.schedule.q_sample(chain_u, flat_t, flat_noise)
     steps = torch.arange(critic.num_steps, device=observation.device)
     table = stacked.time_table(steps)  # [N, T, W]
     time_features = torch.gather(table, 1, t.reshape(n, -1, 1).expand(-1, -1, table.shape[-1]))
     features = stacked.condition(flat_observation, flat_action) + time_features.unsqueeze(1)
     loss = critic.denoising_terms(x_t, flat_t, stacked.denoise(x_t, features), flat_noise, chain_u, error)
-    return loss.view(n, *batch)
+    return loss.mean(1).view(n, *batch)  # (the pair's average with antithetic noise)
