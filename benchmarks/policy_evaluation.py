@@ -102,6 +102,7 @@ VARIANTS = {
     "ddim": {"critic": {"reverse_variance": "ddim"}},  # DDIM's deterministic reverse step (eta = 0) on the same denoiser
     "steps20": {"critic": {"steps": 20}},  # T = 20 diffusion steps (the paper's sec. 5.4 ablation), not 10
     "max_beta095": {"critic": {"max_beta": 0.95}},  # the cosine schedule's betas clipped at 0.95, not 0.999
+    "tweedie_max_beta095": {"critic": {"reverse_variance": "tweedie", "max_beta": 0.95}},  # the two sampler fixes together
     "prior01": {"critic": {"prior_std": 0.1}},  # an untrained critic samples N(0, 0.1^2) around m(s, a), not N(0, 1)
     "prior03": {"critic": {"prior_std": 0.3}},  # the same with N(0, 0.3^2)
     "critic_lr_1e3": {"lr": 1e-3},  # the diffusion critic at Adam 1e-3 (the regression critic keeps 3e-4)

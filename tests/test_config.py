@@ -118,6 +118,12 @@ def test_actor_on_the_location_without_a_location_head_is_refused():
     validate_config(config("algo.actor_value=location"))  # accepted
 
 
+def test_actor_on_the_median_with_a_learned_variance_is_refused():
+    with pytest.raises(ConfigError, match="actor_value=median needs diffusion.reverse_variance other than 'learned'"):
+        validate_config(config("algo.actor_value=median", "diffusion.reverse_variance=learned"))
+    validate_config(config("algo.actor_value=median", "diffusion.reverse_variance=tweedie"))  # accepted
+
+
 def _built_loss(*overrides: str):
     """The loss the recipe's factories build from a validated config."""
     from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss
@@ -225,6 +231,12 @@ def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
 def test_denoising_coupling_reaches_the_loss():
     assert _built_loss("env=InvertedPendulum").denoising_coupling == "independent"
     assert _built_loss("env=InvertedPendulum", "algo.denoising_coupling=shared").denoising_coupling == "shared"
+
+
+def test_actor_value_median_reaches_the_loss():
+    loss = _built_loss("env=InvertedPendulum", "algo.actor_value=median")
+    assert loss.actor_value == "median" and loss.median_schedule.reverse_variance == "ddim"
+    assert loss.median_schedule.kind == loss.noise_schedule.kind == "cosine"
 
 
 def test_antithetic_noise_reaches_the_loss():

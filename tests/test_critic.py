@@ -372,6 +372,64 @@ def test_adaptive_variance_chain_reproduces_a_gaussian_law_at_ten_steps(s):
     assert results["posterior"] < 0.85
 
 
+class _ExactMixtureDenoiser:
+    """The exact noise residual E[eps | x_t] - sqrt(1 - ab_t) x_t for a mixture of two Gaussians of width 0.2: 0.7 at
+    +0.5 and 0.3 at -1 (mean 0.05, median 0.387), for ``reverse_chain`` (features carry the step index)."""
+
+    weights, means, width = torch.tensor([0.7, 0.3], dtype=torch.float64), torch.tensor([0.5, -1.0], dtype=torch.float64), 0.2
+
+    def __init__(self, schedule: NoiseSchedule) -> None:
+        self.schedule = schedule
+
+    def denoise(self, x, features):
+        ab = self.schedule.alphas_cumprod[int(features.flatten()[0].item())].double()
+        variance = ab * self.width**2 + 1 - ab  # of x_t given the component
+        responsibility = (self.weights.log() - (x - ab.sqrt() * self.means) ** 2 / (2 * variance)).softmax(-1)
+        x0 = (responsibility * (self.means + ab.sqrt() * self.width**2 * (x - ab.sqrt() * self.means) / variance)).sum(-1, True)
+        return (x - ab.sqrt() * x0) / (1 - ab).sqrt() - (1 - ab).sqrt() * x
+
+    def quantile(self, q: float) -> float:
+        low, high = -3.0, 3.0
+        for _ in range(60):  # bisection on the mixture's distribution function
+            middle = (low + high) / 2
+            cdf = (self.weights * 0.5 * (1 + torch.erf((middle - self.means) / (self.width * 2**0.5)))).sum().item()
+            low, high = (middle, high) if cdf < q else (low, middle)
+        return middle
+
+
+def test_the_deterministic_chain_carries_x_T_quantiles_onto_the_laws_quantiles():
+    # actor_value="median" reads the learned law's median as DDIM's chain from x_T = 0: in one dimension the
+    # probability-flow map is monotone, so N(0, 1)'s quantiles land on the law's. With the exact denoiser of a skewed
+    # mixture, ten cosine steps put x_T = 0 at 0.401 (median 0.387, mean 0.05); DDPM's chain without its noise at 0.453.
+    schedule = NoiseSchedule(10)
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (8,)), schedule, clip_denoised=None)
+    exact = _ExactMixtureDenoiser(schedule)
+    steps, condition = torch.arange(10, dtype=torch.float64).view(10, 1, 1), torch.zeros(1, 1, dtype=torch.float64)
+    ddim = schedule.deterministic()
+    for q, tolerance in ((0.5, 0.03), (0.75, 0.05), (0.25, 0.1)):
+        x_T = torch.full((1, 1, 1), 2**0.5 * torch.erfinv(torch.tensor(2 * q - 1.0)).item(), dtype=torch.float64)
+        z = critic.reverse_chain(exact, condition, steps, x_T, schedule=ddim).item()
+        assert abs(z - exact.quantile(q)) < tolerance, (q, z, exact.quantile(q))
+    median = critic.reverse_chain(exact, condition, steps, torch.zeros(1, 1, 1, dtype=torch.float64), schedule=ddim).item()
+    assert abs(median - 0.05) > 0.3  # not the mean
+    noiseless = critic.reverse_chain(exact, condition, steps, torch.zeros(10, 1, 1, dtype=torch.float64)).item()
+    assert abs(median - exact.quantile(0.5)) < 0.5 * abs(noiseless - exact.quantile(0.5))
+
+
+def test_a_chains_schedule_must_keep_the_critics_betas_and_variance_output():
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (8,)), NoiseSchedule(10))
+    observation, action = torch.randn(4, 3), torch.randn(4, 2)
+    torch.testing.assert_close(  # the critic's own schedule, passed or not, is the same chain
+        critic.sample(observation, action, noise=torch.zeros(10, 1, 4, 1), schedule=critic.schedule),
+        critic.sample(observation, action, noise=torch.zeros(10, 1, 4, 1)))
+    for other in (NoiseSchedule(5, reverse_variance="ddim"), NoiseSchedule(10, "linear", reverse_variance="ddim"),
+                  NoiseSchedule(10, reverse_variance="ddim", max_beta=0.95)):
+        with pytest.raises(ValueError, match="other betas than the critic's"):
+            critic.sample(observation, action, schedule=other)
+    with pytest.raises(ValueError, match="reverse_variance='learned' does not fit a critic with reverse_variance='posterior'"):
+        critic.sample(observation, action, schedule=NoiseSchedule(10, reverse_variance="learned"))
+
+
 def test_learned_variance_needs_a_denoiser_with_a_variance_output():
     with pytest.raises(ValueError, match="reverse_variance='learned'.*with a variance output"):
         DiffusionCritic(DenoisingMLP(3, 2), NoiseSchedule(10, reverse_variance="learned"))

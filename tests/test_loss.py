@@ -706,30 +706,52 @@ def test_actor_loss_on_the_target_critics_reaches_the_actor_only():
         VDRLLoss(make_tanh_actor(), make_critic(), actor_critics="critics")
 
 
-def test_actor_value_location_maximises_the_critics_locations_and_reaches_the_actor_only():
-    loss = _perturbed_loss(actor_value="location", reduction="none")
-    data = make_batch(16)
-    action, log_prob = _next_actions(loss, data["observation"], loss.actor_network_params, seed=5)
-    locations = ensemble_location(loss.critic, loss.value_network_params, data["observation"], action).squeeze(-1)
-    assert not torch.allclose(locations[0], locations[1])  # the min over critics matters here
-    expected = -locations.min(0).values + loss.log_alpha.exp() * log_prob
+def _assert_the_actor_maximises(loss: VDRLLoss, data: TensorDict, values: torch.Tensor, log_prob: torch.Tensor) -> None:
+    """``loss.actor_loss`` (its action drawn at seed 5) is -min_i values_i + alpha log pi, not eq. 13's samples' value,
+    and its gradient reaches the actor only."""
+    assert not torch.allclose(values[0], values[1])  # the min over critics matters here
+    expected = -values.min(0).values + loss.log_alpha.exp() * log_prob
     torch.manual_seed(5)
     actual, info = loss.actor_loss(data.clone())
     torch.testing.assert_close(actual, expected, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(info["q_estimate"], locations.min(0).values, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(info["q_estimate"], values.min(0).values, rtol=1e-4, atol=1e-4)
     torch.manual_seed(5)
     samples_loss = _perturbed_loss(reduction="none")
-    samples_loss.load_state_dict(loss.state_dict())
+    samples_loss.load_state_dict(loss.state_dict(), strict=False)  # (strict=False: the median's DDIM schedule)
     assert not torch.allclose(samples_loss.actor_loss(data.clone())[0], actual, atol=1e-3)  # eq. 13's samples differ
     actual.sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.actor_network_params.values(True, True)
                if p.requires_grad)
     assert all(p.grad is None for p in loss.value_network_params.values(True, True))
-    with pytest.raises(ValueError, match="'mean'.*samples.*location"):
+
+
+def test_actor_value_location_maximises_the_critics_locations_and_reaches_the_actor_only():
+    loss = _perturbed_loss(actor_value="location", reduction="none")
+    data = make_batch(16)
+    action, log_prob = _next_actions(loss, data["observation"], loss.actor_network_params, seed=5)
+    locations = ensemble_location(loss.critic, loss.value_network_params, data["observation"], action).squeeze(-1)
+    _assert_the_actor_maximises(loss, data, locations, log_prob)
+    with pytest.raises(ValueError, match="'mean'.*samples.*location.*median"):
         VDRLLoss(make_tanh_actor(), make_critic(), actor_value="mean")
     with pytest.raises(ValueError, match="location head"):
         VDRLLoss(make_tanh_actor(), DiffusionCritic(DenoisingMLP(3, 2, num_cells=(16,), location_head=False),
                                                     NoiseSchedule(5)), actor_value="location")
+
+
+def test_actor_value_median_maximises_each_critics_deterministic_chain_from_zero_and_reaches_the_actor_only():
+    loss = _perturbed_loss(actor_value="median", reduction="none")
+    data = make_batch(16)
+    action, log_prob = _next_actions(loss, data["observation"], loss.actor_network_params, seed=5)
+    ddim = NoiseSchedule(10, reverse_variance="ddim")  # the critics' betas (make_critic: T = 10, cosine), DDIM's steps
+    medians = torch.stack([  # each critic by hand: its own module, DDIM's chain, x_T = 0
+        loss.get_critic(i).sample(data["observation"], action, noise=torch.zeros(1, 1, 16, 1), schedule=ddim)[0, :, 0]
+        for i in range(2)
+    ])
+    _assert_the_actor_maximises(loss, data, medians, log_prob)
+    learned = DiffusionCritic(DenoisingMLP(3, 2, num_cells=(16,), learned_variance=True),
+                              NoiseSchedule(5, reverse_variance="learned"))
+    with pytest.raises(ValueError, match="actor_value='median' needs a reverse variance that is not 'learned'"):
+        VDRLLoss(make_tanh_actor(), learned, actor_value="median")
 
 
 def test_temperature_moves_toward_the_target_entropy():

@@ -152,3 +152,12 @@ def test_the_learned_variances_prior_is_not_in_the_state_dict():
     assert set(schedule.state_dict()) == set(NoiseSchedule(10).state_dict())
     NoiseSchedule(10, reverse_variance="learned").load_state_dict(NoiseSchedule(10).state_dict())  # strict
     assert schedule.double().log_one_minus_alphas_cumprod.dtype == torch.float64  # still a buffer: moves with the module
+
+
+@pytest.mark.parametrize("kind", ["linear", "cosine", "vp"])
+def test_deterministic_schedule_keeps_the_betas_and_takes_ddims_steps(kind):
+    schedule = NoiseSchedule(6, kind, reverse_variance="tweedie", max_beta=0.95)
+    ddim = schedule.deterministic()
+    assert (ddim.num_steps, ddim.kind, ddim.max_beta, ddim.reverse_variance) == (6, kind, 0.95, "ddim")
+    torch.testing.assert_close(ddim.betas, schedule.betas, rtol=0, atol=0)
+    assert ddim.noise_draws == 1 and all(step[4] == 0.0 for step in ddim.reverse_coefficients)  # x_T is all it draws

@@ -139,6 +139,9 @@ def validate_config(cfg: Any) -> None:
             _check(cfg, "algo.actor_value", lambda v: v in ACTOR_VALUES, f"one of {ACTOR_VALUES}")
             if cfg.algo.actor_value == "location" and not cfg.diffusion.location_head:
                 raise ConfigError("algo.actor_value=location needs diffusion.location_head=true (the location it maximises).")
+            if cfg.algo.actor_value == "median" and cfg.diffusion.get("reverse_variance", "posterior") == "learned":
+                raise ConfigError("algo.actor_value=median needs diffusion.reverse_variance other than 'learned' (the median "
+                                  "is read from the deterministic chain, which does not use the variance output).")
         centre = cfg.algo.get("target_clip_centre", "location")  # absent from runs saved before the key existed
         if "target_clip_centre" in cfg.algo:
             _check(cfg, "algo.target_clip_centre", lambda v: v in CLIP_CENTRES, f"one of {CLIP_CENTRES}")

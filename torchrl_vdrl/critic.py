@@ -206,6 +206,7 @@ class DiffusionCritic(TensorDictModuleBase):
         *,
         noise: torch.Tensor | None = None,
         target: bool = False,
+        schedule: NoiseSchedule | None = None,
     ) -> torch.Tensor:
         """Runs the reverse chain: ``num_samples`` draws of Z(s, a), shape ``[num_samples, *batch, 1]``.
 
@@ -214,18 +215,40 @@ class DiffusionCritic(TensorDictModuleBase):
         ``noise[0]`` is x_T and ``noise[t]`` the noise of reverse step t >= 1 (step 0 adds none, except with an adaptive
         reverse variance, whose last step draws ``noise[T]``; DDIM's chain draws x_T alone).
         ``target=True`` de-normalises with the target copies' statistics (see ``ReturnNormalizer``): for a
-        critic whose weights are the target (Polyak-averaged) weights.
+        critic whose weights are the target (Polyak-averaged) weights. ``schedule`` runs the chain with other reverse
+        steps for the same betas (:meth:`NoiseSchedule.deterministic`'s, for the median), the critic's own by default.
         """
         check_count("num_samples", num_samples)
+        schedule = self.chain_schedule(schedule)
         condition = self.denoiser.condition(observation, action)
         steps = torch.arange(self.num_steps, device=condition.device)
         time_features = self.denoiser.time_features(steps)  # [T, width], one row per step index
         if noise is None:
             noise = torch.randn(
-                self.noise_draws, num_samples, *condition.shape[:-1], 1, device=condition.device, dtype=condition.dtype
+                schedule.noise_draws, num_samples, *condition.shape[:-1], 1, device=condition.device, dtype=condition.dtype
             )
         location = self.denoiser.location(observation, action)
-        return self.reverse_chain(self.denoiser, condition, time_features, noise, target=target, location=location)
+        return self.reverse_chain(self.denoiser, condition, time_features, noise, target=target, location=location,
+                                  schedule=schedule)
+
+    def chain_schedule(self, schedule: NoiseSchedule | None) -> NoiseSchedule:
+        """``schedule`` checked against the critic's own (the default): the same betas, and no variance output for
+        the denoiser to have been trained without."""
+        if schedule is None or schedule is self.schedule:
+            return self.schedule
+        own = self.schedule
+        if (schedule.num_steps, schedule.kind, schedule.max_beta) != (own.num_steps, own.kind, own.max_beta):
+            raise ValueError(
+                f"schedule {schedule.extra_repr()} has other betas than the critic's ({own.extra_repr()}): a chain may "
+                "change its reverse steps, not the noise levels its denoiser was trained at."
+            )
+        if schedule.learned_variance != own.learned_variance:
+            raise ValueError(
+                f"schedule reverse_variance={schedule.reverse_variance!r} does not fit a critic with "
+                f"reverse_variance={own.reverse_variance!r}: a denoiser has a variance output exactly when its steps are "
+                "'learned' ones, which read it."
+            )
+        return schedule
 
     def reverse_chain(
         self,
@@ -235,14 +258,15 @@ class DiffusionCritic(TensorDictModuleBase):
         noise: torch.Tensor,
         target: bool = False,
         location: torch.Tensor | None = None,
+        schedule: NoiseSchedule | None = None,
     ) -> torch.Tensor:
         """Eq. 4 from precomputed features: x_T = noise[0], then T reverse steps, shifted by ``location``
         (m(s, a), broadcast against the samples) and mapped back to raw returns.
 
         ``denoiser`` is this critic's denoiser or a batched stand-in for an ensemble of them
-        (``torchrl_vdrl.ensemble``): only ``denoise`` is called, and shapes broadcast.
+        (``torchrl_vdrl.ensemble``): only ``denoise`` is called, and shapes broadcast. ``schedule``: as in :meth:`sample`.
         """
-        schedule = self.schedule
+        schedule = self.chain_schedule(schedule)
         x = noise[0]  # u_T: the chain runs on u = x - m(s, a), see the module doc
         for t in reversed(range(schedule.num_steps)):
             features = condition + time_features[t]

@@ -33,6 +33,7 @@ from .activations import activation_with_tangent
 from .chain_gradient import chain_by_hand
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP, has_location_head
+from .schedule import NoiseSchedule
 
 COUPLINGS = ("shared", "independent")
 
@@ -135,6 +136,7 @@ def ensemble_sample(
     reference: bool = False,
     coupling: str = "independent",
     randomness: str = "error",
+    schedule: NoiseSchedule | None = None,
 ) -> torch.Tensor:
     """Return samples of every member, shape ``[N, num_samples, *batch, 1]``.
 
@@ -143,39 +145,42 @@ def ensemble_sample(
     ``coupling="shared"`` (see the module doc). ``target=True``: the params are target copies,
     de-normalised with the target statistics. ``reference=True`` takes the vmap path, whose ``torch.vmap``
     runs with ``randomness`` (the loss's ``vmap_randomness``): the chain's noise is drawn outside, so only a
-    denoiser with random layers (dropout) needs ``"different"``.
+    denoiser with random layers (dropout) needs ``"different"``. ``schedule``: other reverse steps for the critic's
+    betas (:meth:`DiffusionCritic.sample`), the critic's own by default.
     """
     check_count("num_samples", num_samples)
     check_coupling(coupling)
+    schedule = critic.chain_schedule(schedule)
     n = params.batch_size[0]
     batch = observation.shape[:-1]
     if noise is None:
         members = 1 if coupling == "shared" else n
-        noise = torch.randn(members, critic.noise_draws, num_samples, *batch, 1, device=observation.device, dtype=observation.dtype)
+        noise = torch.randn(members, schedule.noise_draws, num_samples, *batch, 1, device=observation.device, dtype=observation.dtype)
         noise = noise.expand(n, *noise.shape[1:])
-    elif noise.shape[:2] != (n, critic.noise_draws):
-        raise ValueError(f"noise has shape {tuple(noise.shape)}; expected [{n}, {critic.noise_draws}, num_samples, *batch, 1] "
-                         f"(noise draws per chain with reverse_variance={critic.schedule.reverse_variance!r}: {critic.noise_draws}).")
+    elif noise.shape[:2] != (n, schedule.noise_draws):
+        raise ValueError(f"noise has shape {tuple(noise.shape)}; expected [{n}, {schedule.noise_draws}, num_samples, *batch, 1] "
+                         f"(noise draws per chain with reverse_variance={schedule.reverse_variance!r}: {schedule.noise_draws}).")
     if reference or not isinstance(critic.denoiser, DenoisingMLP):
 
         def member(member_params: TensorDictBase, member_noise: torch.Tensor) -> torch.Tensor:
             with member_params.to_module(critic.denoiser, preserve_module_state=False):
-                return critic.sample(observation, action, num_samples, noise=member_noise, target=target)
+                return critic.sample(observation, action, num_samples, noise=member_noise, target=target, schedule=schedule)
 
         return torch.vmap(member, randomness=randomness)(params, noise)
     stacked = _StackedDenoisingMLP(critic.denoiser, params)
     flat_observation, flat_action = _flat(observation, action)
     steps = torch.arange(critic.num_steps, device=observation.device)
     time_features = stacked.time_table(steps).transpose(0, 1).unsqueeze(2).unsqueeze(2)  # [T, N, 1, 1, W]
-    flat_noise = noise.reshape(n, critic.noise_draws, num_samples, -1, 1).transpose(0, 1)  # [noise_draws, N, K, B, 1]
+    flat_noise = noise.reshape(n, schedule.noise_draws, num_samples, -1, 1).transpose(0, 1)  # [noise_draws, N, K, B, 1]
     condition = stacked.condition(flat_observation, flat_action)
     location = stacked.location(flat_observation, flat_action)
     chain = chain_by_hand(
-        critic.denoiser.body, params, condition, time_features, flat_noise, critic.schedule,
+        critic.denoiser.body, params, condition, time_features, flat_noise, schedule,
         critic.clip_denoised, critic.x0_weights,
     )
     if chain is None:
-        samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target, location=location)
+        samples = critic.reverse_chain(stacked, condition, time_features, flat_noise, target=target, location=location,
+                                       schedule=schedule)
     else:  # eq. 13's pass: the chain's backward by hand (chain_gradient.py), the rest through autograd
         samples = critic.to_returns(chain, location, target=target)
     return samples.view(n, num_samples, *batch, 1)

@@ -26,7 +26,7 @@ from .target import LOCATION_TARGETS, TARGET_POLICIES, SampleSelectionTarget
 REDUCTIONS = ("mean", "sum", "none")
 ACTOR_CRITICS = ("online", "target")  # whose return samples eq. 13 differentiates: the critics, or their Polyak targets
 CLIP_CENTRES = ("location", "chain")  # what target_clip centres on: m_i(s, a), or critic i's noiseless chain at (s, a)
-ACTOR_VALUES = ("samples", "location")  # what eq. 13 maximises: the chain's return samples, or the critics' locations
+ACTOR_VALUES = ("samples", "location", "median")  # what eq. 13 maximises: the chain's samples, the locations, the medians
 
 
 def _reset_parameters(module: nn.Module) -> None:
@@ -137,6 +137,13 @@ class VDRLLoss(LossModule):
             chain) or ``"location"`` (ours, a diagnostic ablation after DSAC-T, whose actor maximises its critic's
             mean): min over critics of their locations m_i(s, a), no chain run, so the action gradient is the
             location's slope alone, not the chain's. It needs a denoiser with a location head, else ``ValueError``.
+            ``"median"`` (ours, an ablation): min over critics of the median of each critic's learned return law, read
+            as DDIM's deterministic chain from x_T = 0 (:meth:`NoiseSchedule.deterministic`), a robust readout of the
+            same critics (a median moves less with a law's tail than its mean), after the finding that the Huber
+            critic loss of TorchRL's ``SACLoss`` is what leads on InvertedPendulum. The critics still learn eq. 10 on
+            eq. 11's sampled target; only what the actor maximises changes. Measured: no gain there (the learned laws'
+            medians lie within about one return unit of their means at the policy's actions; ``docs/results.md``).
+            Not with a learned reverse variance (``ValueError``).
         target_clip: b, in raw return units, or ``None`` (the paper: eq. 10 fits eq. 11's target as it is). With b, critic
             i fits m_i(s, a) + clamp(y - m_i(s, a), -b, b), y clipped to within b of its own location (ours, after DSAC-T's
             bounded TD error, whose bound is 3 running standard deviations of its critic; here a fixed b, for the
@@ -276,6 +283,9 @@ class VDRLLoss(LossModule):
         critics = self._ensemble_members(value_network, num_value_nets)
         if actor_value == "location" and not has_location_head(critics[0].denoiser):
             raise ValueError("actor_value='location' needs a denoiser with a location head (location_head=True).")
+        if actor_value == "median" and critics[0].schedule.learned_variance:
+            raise ValueError("actor_value='median' needs a reverse variance that is not 'learned': the median is read "
+                             "from the deterministic chain, which has no use for the denoiser's variance output.")
         if target_clip is not None:
             check_positive_finite("target_clip", target_clip, "(raw return units) or None")
             if target_clip_centre == "location" and not critics[0].location_regression:
@@ -326,6 +336,8 @@ class VDRLLoss(LossModule):
         self.__dict__["critic"] = critic
         # Registered so that state_dict and .to() carry them; they are the first critic's own modules.
         self.noise_schedule = critic.schedule
+        if actor_value == "median":  # the same betas, DDIM's steps: x_T = 0 maps onto the learned law's median
+            self.median_schedule = critic.schedule.deterministic()
         self.return_normalizer = critic.normalizer
         # The normaliser's statistics as a source / target pair: any TorchRL target updater stepping this loss
         # moves the target statistics with the target weights (see ReturnNormalizer).
@@ -614,7 +626,12 @@ class VDRLLoss(LossModule):
         observation = tensordict.get(self.critic.in_keys[0])
         target = self.actor_critics == "target"
         params = self.target_value_network_params if target else self.value_network_params
-        if self.actor_value == "location":
+        if self.actor_value == "median":
+            n, batch = self.num_value_nets, observation.shape[:-1]
+            origin = observation.new_zeros(1, 1, 1, *batch, 1).expand(n, -1, -1, *batch, -1)  # x_T = 0, N(0, 1)'s median
+            values = ensemble_sample(self.critic, params.detach(), observation, action, noise=origin, target=target,
+                                     randomness=self.vmap_randomness, schedule=self.median_schedule)[:, 0]
+        elif self.actor_value == "location":
             values = ensemble_location(self.critic, params.detach(), observation, action, target=target,
                                        randomness=self.vmap_randomness)
         else:
@@ -622,7 +639,7 @@ class VDRLLoss(LossModule):
                 self.critic, params.detach(), observation, action, self.num_samples, target=target,
                 coupling=self.coupling, randomness=self.vmap_randomness,
             ).mean(1)
-        q_estimate = values.min(0).values.squeeze(-1)  # Eq. 13: min over critics (of the MC mean, or of the locations)
+        q_estimate = values.min(0).values.squeeze(-1)  # Eq. 13: min over critics (of the MC mean, the locations or medians)
         loss = -q_estimate
         info = {"q_estimate": q_estimate.detach()}
         if self.entropy:

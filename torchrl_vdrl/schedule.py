@@ -155,6 +155,13 @@ class NoiseSchedule(nn.Module):
         ]
         self.reverse_variances: list[float] = posterior_variance.tolist()  # beta-tilde_t, the learned variance's floor
 
+    def deterministic(self) -> NoiseSchedule:
+        """The same betas with DDIM's deterministic steps (``reverse_variance="ddim"``): the chain a trained eq. 10
+        denoiser defines without its noise, the discretised probability-flow map from x_T to x_0. In one dimension
+        that map is monotone (paths of a probability-flow ODE do not cross), so it carries each quantile of x_T's
+        N(0, 1) to the same quantile of the law the denoiser learned: x_T = 0 lands on its median."""
+        return NoiseSchedule(self.num_steps, self.kind, "ddim", self.max_beta).to(self.betas.device)
+
     def _step_mean_coefficients(self, coefficients: dict[str, torch.Tensor], t: int) -> tuple[float, float]:
         """The reverse step's mean as c_0 x-hat_0 + c_t x_t: the posterior's (eq. 4), or DDIM's (eta = 0), which puts
         x-hat_0 at the noise level of step t - 1 along the noise eps-hat = (x_t - sqrt(ab_t) x-hat_0) / sqrt(1 - ab_t)

@@ -8,7 +8,7 @@ antithetic_noise: false  # ours: eq. 10 scores each (t, epsilon) also at -epsilo
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
 target_samples: 1      # paper: one sample per target critic in eq. 11 (K > 1: their mean, an ablation; lower_mean: the draws that choose)
 targets_per_transition: 1  # paper: one eq. 11 target per transition (M > 1: M targets, each its own eq. 10 term)
-actor_value: samples   # paper: eq. 13 maximises the chain's return samples (location: the critics' m(s, a), an ablation)
+actor_value: samples   # paper: eq. 13 maximises the chain's return samples (location: the critics' m(s, a); median: their laws' medians; ablations)
 actor_critics: online  # ours (SAC, DSAC-T): eq. 13 differentiates the critics (target: their Polyak copies, as eq. 13 prints)
 target_policy: target  # paper (Algorithm 1): a' in eq. 11 from the Polyak target policy (online: the current one)
 target_clip: null      # ours (DSAC-T's bounded TD error, a fixed bound): eq. 10 fits y clipped to m_i(s, a) +- this, raw return units
