@@ -21,6 +21,7 @@ from .critic import CLIP_SIDES, DiffusionCritic
 from .denoiser import has_location_head
 from .ensemble import check_coupling, ensemble_denoising_loss, ensemble_location, ensemble_sample
 from .policy import check_entropy_actor, sample_action
+from .schedule import NoiseSchedule
 from .target import LOCATION_TARGETS, TARGET_POLICIES, SampleSelectionTarget
 
 REDUCTIONS = ("mean", "sum", "none")
@@ -601,11 +602,17 @@ class VDRLLoss(LossModule):
     def _chain_centre(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Every critic's noiseless reverse chain at (s, a), raw returns ``[N, *batch, 1]``: the centre of the law it
         has learned (``target_clip_centre="chain"``)."""
-        n = self.num_value_nets
-        noise = torch.zeros(1, self.critic.noise_draws, 1, *observation.shape[:-1], 1, device=observation.device,
-                            dtype=observation.dtype).expand(n, -1, -1, *observation.shape[:-1], -1)
-        return ensemble_sample(self.critic, self.value_network_params.detach(), observation, action, noise=noise,
-                               randomness=self.vmap_randomness)[:, 0]
+        return self._noiseless_chains(self.value_network_params, observation, action)
+
+    def _noiseless_chains(self, params: TensorDictBase, observation: torch.Tensor, action: torch.Tensor, *,
+                          target: bool = False, schedule: NoiseSchedule | None = None) -> torch.Tensor:
+        """Every critic's reverse chain (the critic's own steps, or ``schedule``'s) with all its noise at zero, raw
+        returns ``[N, *batch, 1]``; differentiable in ``action``, the critics' weights detached."""
+        n, batch = self.num_value_nets, observation.shape[:-1]
+        draws = (self.critic.schedule if schedule is None else schedule).noise_draws
+        noise = observation.new_zeros(1, draws, 1, *batch, 1).expand(n, -1, -1, *batch, -1)
+        return ensemble_sample(self.critic, params.detach(), observation, action, noise=noise, target=target,
+                               randomness=self.vmap_randomness, schedule=schedule)[:, 0]
 
     @torch.no_grad()
     def _td_error(self, observation: torch.Tensor, action: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -626,11 +633,8 @@ class VDRLLoss(LossModule):
         observation = tensordict.get(self.critic.in_keys[0])
         target = self.actor_critics == "target"
         params = self.target_value_network_params if target else self.value_network_params
-        if self.actor_value == "median":
-            n, batch = self.num_value_nets, observation.shape[:-1]
-            origin = observation.new_zeros(1, 1, 1, *batch, 1).expand(n, -1, -1, *batch, -1)  # x_T = 0, N(0, 1)'s median
-            values = ensemble_sample(self.critic, params.detach(), observation, action, noise=origin, target=target,
-                                     randomness=self.vmap_randomness, schedule=self.median_schedule)[:, 0]
+        if self.actor_value == "median":  # DDIM's chain from x_T = 0, N(0, 1)'s median
+            values = self._noiseless_chains(params, observation, action, target=target, schedule=self.median_schedule)
         elif self.actor_value == "location":
             values = ensemble_location(self.critic, params.detach(), observation, action, target=target,
                                        randomness=self.vmap_randomness)
