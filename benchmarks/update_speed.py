@@ -13,7 +13,8 @@ critic-only step (its critics' loss alone, what ``algo.policy_delay`` = k runs k
 and the mean update at ``--policy-delay`` (default 2) is derived from the two. The eager VDRL update is also timed
 with eq. 13's reverse chain differentiated by autograd (``vdrl_autograd_chain``), the path before the hand-written
 backward of ``torchrl_vdrl/chain_gradient.py``, and with that backward walking every row of the chain
-(``vdrl_dense_backward``, what it does on a GPU) instead of the selected critic's rows alone (on a CPU). Issue
+(``vdrl_dense_backward``, what it does on a GPU) instead of the selected critic's rows alone (on a CPU), and with
+``algo.antithetic_noise`` (``vdrl_antithetic``: eq. 10's (t, epsilon) also scored at -epsilon, in the same pass). Issue
 #12's targets are printed beside the figures.
 """
 from __future__ import annotations
@@ -52,11 +53,11 @@ def make_actor(obs_dim, act_dim, width, activation, device):
     )
 
 
-def make_vdrl(args, device):
+def make_vdrl(args, device, antithetic_noise: bool = False):
     actor = make_actor(args.obs_dim, args.act_dim, args.width, nn.GELU, device)
     denoiser = DenoisingMLP(args.obs_dim, args.act_dim, (args.width, args.width), location_head=not args.no_location_head)
     critic = DiffusionCritic(denoiser, NoiseSchedule(args.steps)).to(device)
-    return VDRLLoss(actor, critic, num_samples=args.num_samples, check_finite=False)
+    return VDRLLoss(actor, critic, num_samples=args.num_samples, check_finite=False, antithetic_noise=antithetic_noise)
 
 
 def make_sac(args, device):
@@ -218,13 +219,14 @@ def main():
         results["device_name"] = torch.cuda.get_device_name()
     variants = (("vdrl", make_vdrl, False), ("vdrl_autograd_chain", make_vdrl, False),
                 ("vdrl_dense_backward", make_vdrl, False), ("vdrl_critic_only", make_vdrl, True),
-                ("sac", make_sac, False))
+                ("vdrl_antithetic", functools.partial(make_vdrl, antithetic_noise=True), False), ("sac", make_sac, False))
+    eager_only = ("vdrl_autograd_chain", "vdrl_dense_backward", "vdrl_antithetic")
     contexts = {"vdrl_autograd_chain": autograd_reverse_chain, "vdrl_dense_backward": dense_chain_backward}
     for mode in modes:
         updates = {}
         for name, factory, critic_only in variants:
-            if name in contexts and mode != "eager":
-                continue  # inside torch.compile the chain always runs through autograd
+            if name in eager_only and mode != "eager":
+                continue  # inside torch.compile the chain always runs through autograd; antithetic: eager alone
             update = make_update(factory(args, device), critic_only)
             if name in contexts:
                 update = _inside(contexts[name], update)
@@ -256,6 +258,8 @@ def main():
                          results["sac_eager_ms"], ""))
             rows.append(("update, eager, backward on every row", results["vdrl_dense_backward_eager_ms"],
                          results["sac_eager_ms"], ""))
+            rows.append(("update, eager, antithetic eq. 10 pair", results["vdrl_antithetic_eager_ms"],
+                         results["sac_eager_ms"], ""))
     rows.append(("GFLOP per update", results["vdrl_gflop"], results["sac_gflop"], ""))
     rows.append(("actor inference, 1 obs (ms)", results["vdrl_inference_ms"], results["sac_inference_ms"], ""))
     print(f"\n| {'figure':38s} | {'VDRL':>9s} | {'SAC':>9s} | {'VDRL / SAC':>10s} | target (#12) |")
@@ -269,6 +273,8 @@ def main():
               f"matmul ({results['matmul_gflops']:.1f} GFLOP/s, same run; target >= 0.5)")
     hand, autograd = results["vdrl_eager_ms"], results["vdrl_autograd_chain_eager_ms"]
     print(f"eq. 13's chain by hand: {hand:.2f} ms against {autograd:.2f} ms through autograd ({autograd / hand:.2f}x)")
+    anti = results["vdrl_antithetic_eager_ms"]
+    print(f"algo.antithetic_noise=true: {anti:.2f} ms against {hand:.2f} ms ({anti / hand:.2f}x)")
     if device.type == "cpu":
         dense = results["vdrl_dense_backward_eager_ms"]
         print(f"its backward on the selected critic's rows: {hand:.2f} ms against {dense:.2f} ms on every row "

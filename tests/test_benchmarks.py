@@ -59,6 +59,24 @@ def test_profile_figures_compare_the_critics_action_profile_with_the_truths():
     assert flipped["end_sign"] == 0.0 and flipped["range"] == pytest.approx(4.0)
 
 
+def test_td_error_figures_split_the_errors_a_bound_moves_by_side():
+    td_errors = load_benchmark("td_errors")
+    # Two critics, 100 transitions: errors -49.5 .. +49.5 in steps of 1 (critic 1 the same, negated), spread 2
+    # everywhere, so DSAC-T's bound is 3 * 2 = 6; the transitions with the largest |error| (index 0 and 99) terminate.
+    error = torch.arange(100, dtype=torch.float32) - 49.5
+    error = torch.stack([error, -error])
+    terminated = torch.zeros(100, dtype=torch.bool)
+    terminated[[0, 99]] = True
+    figures = td_errors.td_error_figures(error, torch.full_like(error, 2.0), terminated, bound=1.0, xi=3.0)
+    assert figures["xi_sigma"] == pytest.approx(6.0) and figures["sigma"] == pytest.approx(2.0)
+    assert figures["above_one"] == pytest.approx(0.49) and figures["below_one"] == pytest.approx(0.49)  # 98 of 200 per side
+    assert figures["above_xi_sigma"] == pytest.approx(0.44) and figures["below_xi_sigma"] == pytest.approx(0.44)
+    assert figures["p50"] == pytest.approx(25.0, abs=0.5) and figures["p99"] == pytest.approx(49.0, abs=0.6)
+    assert figures["top_terminal"] == 1.0 and figures["terminal"] == pytest.approx(0.02)
+    one_sided = td_errors.td_error_figures(error.clamp_min(0), torch.full_like(error, 2.0), terminated)
+    assert one_sided["below_one"] == 0.0 and one_sided["above_one"] == pytest.approx(0.49)
+
+
 def test_sampler_error_reference_row_is_exact_and_the_default_under_disperses():
     # The benchmark's "exact adaptive" row is the control that makes its other rows the sampler's error: with the
     # exact Var[x_0 | x_t] the chain reproduces a narrow Gaussian law; DDPM's beta-tilde steps keep ~0.6 of its width.

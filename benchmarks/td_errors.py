@@ -1,0 +1,103 @@
+"""How large eq. 11's TD errors are on a VDRL run's own replay buffer, and which of them a bound would move.
+
+    python benchmarks/td_errors.py outputs/InvertedPendulum/vdrl/seed0_<time> 2000 4000 6000
+    python benchmarks/td_errors.py <run dir> 4000 --batch 4096 --xi 3
+
+For each checkpoint: a uniform batch from its replay buffer, eq. 11's sampled target y at each transition (the run's
+own target critics and target policy), and for each critic i its centre c_i(s, a), the reverse chain run without
+noise (what ``algo.target_clip_centre=chain`` clips around), and its per-state spread sigma_i(s, a), the std of 16
+return draws. The TD error is e = y - c_i(s, a), in raw return units. Printed per checkpoint:
+
+- ``|e| p50 / p90 / p99``: how heavy the errors' tail is;
+- ``sigma``: the batch mean of sigma_i(s, a), what DSAC-T's bound is made of (b = xi * its running mean, xi = 3);
+- ``beyond 1``: the share of errors with |e| > 1, what a fixed bound at one return unit moves (``algo.target_clip=1``,
+  TorchRL's Huber loss at 1 for SAC), split into ``above`` (windfalls, y > c + 1) and ``below`` (losses);
+- ``beyond xi sigma``: the same for DSAC-T's bound, b = xi * sigma;
+- ``terminal``: the share of terminating transitions among the 1% largest errors, against the batch's.
+
+Writes ``<run dir>/td_errors.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchrl_vdrl.checkpoint import checkpoint_dir, load_checkpoint  # noqa: E402
+from torchrl_vdrl.ensemble import ensemble_sample  # noqa: E402
+from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss, make_replay_buffer  # noqa: E402
+from torchrl_vdrl.loss import VDRLLoss  # noqa: E402
+
+
+def td_error_figures(error: torch.Tensor, sigma: torch.Tensor, terminated: torch.Tensor, bound: float = 1.0,
+                     xi: float = 3.0) -> dict[str, float]:
+    """Figures of TD errors ``error`` (``[N, B]``: critic, transition; y - c_i), the critics' spreads ``sigma`` (same
+    shape) and the transitions' ``terminated`` flags (``[B]``) against a fixed ``bound`` and DSAC-T's xi * mean sigma."""
+    size = error.abs()
+    p50, p90, p99 = torch.quantile(size.flatten(), torch.tensor([0.5, 0.9, 0.99])).tolist()
+    scale_bound = xi * sigma.mean().item()
+    largest = size.amax(0)  # per transition, over the critics
+    top = largest >= torch.quantile(largest, 0.99)
+    figures = {"p50": p50, "p90": p90, "p99": p99, "sigma": sigma.mean().item(), "xi_sigma": scale_bound,
+               "top_terminal": terminated[top].float().mean().item(), "terminal": terminated.float().mean().item()}
+    for name, b in (("one", bound), ("xi_sigma", scale_bound)):
+        figures[f"above_{name}"] = (error > b).float().mean().item()
+        figures[f"below_{name}"] = (error < -b).float().mean().item()
+    return figures
+
+
+def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
+    torch.manual_seed(args.seed)
+    cpu = torch.device("cpu")
+    env = make_env(cfg, 0)
+    loss, _ = make_loss(cfg, make_actor(cfg, env, cpu), make_critic(cfg, env, cpu))
+    if not isinstance(loss, VDRLLoss):
+        raise SystemExit(f"{run_dir} is a {cfg.algo.name} run: this benchmark reads VDRL's diffusion critics.")
+    buffer = make_replay_buffer(cfg, cpu)
+    loss.load_state_dict(load_checkpoint(checkpoint_dir(run_dir) / f"step_{step:012d}", buffer)["loss"])
+    batch = buffer[torch.randint(len(buffer), (args.batch,))]
+    with torch.no_grad():
+        target = batch.select(*loss.sample_selection.in_keys, strict=False).copy()
+        loss.sample_selection(target, value_params=loss.target_value_network_params,
+                              actor_params=loss.target_actor_network_params,
+                              alpha=loss._alpha if loss.entropy else None, randomness=loss.vmap_randomness)
+        observation, action = batch["observation"], batch["action"]
+        centre = loss._chain_centre(observation, action)  # [N, B, 1]
+        draws = ensemble_sample(loss.critic, loss.value_network_params.detach(), observation, action, 16,
+                                coupling=loss.coupling)  # [N, 16, B, 1]
+    error = (target.get(loss.tensor_keys.value_target) - centre).squeeze(-1)
+    figures = td_error_figures(error, draws.std(1).squeeze(-1), batch["next", "terminated"].reshape(-1),
+                               xi=args.xi)
+    return {"scale": loss.return_normalizer.scale.item(), **figures}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("steps", type=int, nargs="+", help="checkpoints (frames) to measure")
+    parser.add_argument("--batch", type=int, default=2048)
+    parser.add_argument("--xi", type=float, default=3.0, help="DSAC-T's bound in running critic sigmas")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    cfg = OmegaConf.load(args.run_dir / "config.yaml")
+    rows = {}
+    print(f"| frames | \\|e\\| p50 / p90 / p99 | sigma | beyond 1: above / below | beyond {args.xi:g} sigma: above / below "
+          f"| terminal: top 1% / all |")
+    print("|---|---|---|---|---|---|")
+    for step in args.steps:
+        r = rows[step] = measure(cfg, args.run_dir, step, args)
+        print(f"| {step} | {r['p50']:.2f} / {r['p90']:.2f} / {r['p99']:.2f} | {r['sigma']:.2f} | "
+              f"{r['above_one']:.3f} / {r['below_one']:.3f} | {r['above_xi_sigma']:.3f} / {r['below_xi_sigma']:.3f} | "
+              f"{r['top_terminal']:.2f} / {r['terminal']:.3f} |", flush=True)
+    (args.run_dir / "td_errors.json").write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
