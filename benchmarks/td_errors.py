@@ -4,7 +4,7 @@
     python benchmarks/td_errors.py <run dir> 4000 --batch 4096 --xi 3
 
 For each checkpoint: a uniform batch from its replay buffer, eq. 11's sampled target y at each transition (the run's
-own target critics and target policy), and for each critic i its centre c_i(s, a), the reverse chain run without
+own target critics and its eq. 11 policy; one target per transition whatever ``targets_per_transition``), and for each critic i its centre c_i(s, a), the reverse chain run without
 noise (what ``algo.target_clip_centre=chain`` clips around), and its per-state spread sigma_i(s, a), the std of 16
 return draws. The TD error is e = y - c_i(s, a), in raw return units. Printed per checkpoint:
 
@@ -64,15 +64,21 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
     loss.load_state_dict(load_checkpoint(checkpoint_dir(run_dir) / f"step_{step:012d}", buffer)["loss"])
     batch = buffer[torch.randint(len(buffer), (args.batch,))]
     with torch.no_grad():
+        # Eq. 11's target as VDRLLoss.value_loss draws it (one per transition, before any target_clip).
         target = batch.select(*loss.sample_selection.in_keys, strict=False).copy()
+        loss.sample_selection.value_estimator = loss.value_estimator
+        online_policy = loss.target_policy == "online"
         loss.sample_selection(target, value_params=loss.target_value_network_params,
-                              actor_params=loss.target_actor_network_params,
+                              actor_params=loss.actor_network_params if online_policy else loss.target_actor_network_params,
                               alpha=loss._alpha if loss.entropy else None, randomness=loss.vmap_randomness)
+        y = target.get(loss.tensor_keys.value_target)
+        if loss.sample_selection.selection == "independent":
+            y = y.movedim(-2, 0)  # [N, B, 1]: one target per critic
         observation, action = batch["observation"], batch["action"]
         centre = loss._chain_centre(observation, action)  # [N, B, 1]
         draws = ensemble_sample(loss.critic, loss.value_network_params.detach(), observation, action, 16,
-                                coupling=loss.coupling)  # [N, 16, B, 1]
-    error = (target.get(loss.tensor_keys.value_target) - centre).squeeze(-1)
+                                coupling=loss.coupling, randomness=loss.vmap_randomness)  # [N, 16, B, 1]
+    error = (y - centre).squeeze(-1)
     figures = td_error_figures(error, draws.std(1).squeeze(-1), batch["next", "terminated"].reshape(-1),
                                xi=args.xi)
     return {"scale": loss.return_normalizer.scale.item(), **figures}

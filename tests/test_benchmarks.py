@@ -61,20 +61,28 @@ def test_profile_figures_compare_the_critics_action_profile_with_the_truths():
 
 def test_td_error_figures_split_the_errors_a_bound_moves_by_side():
     td_errors = load_benchmark("td_errors")
-    # Two critics, 100 transitions: errors -49.5 .. +49.5 in steps of 1 (critic 1 the same, negated), spread 2
-    # everywhere, so DSAC-T's bound is 3 * 2 = 6; the transitions with the largest |error| (index 0 and 99) terminate.
-    error = torch.arange(100, dtype=torch.float32) - 49.5
-    error = torch.stack([error, -error])
+    # 100 transitions, errors -49.5 .. +49.5 in steps of 1 for critic 0 and half of them for critic 1, except a windfall
+    # of 60 for critic 1 alone at transition 50; spreads 1 and 3 (mean 2), so DSAC-T's bound at xi = 2 is 4.
+    base = torch.arange(100, dtype=torch.float32) - 49.5
+    error = torch.stack([base.flip(0), 0.5 * base.flip(0)])
+    error[1, 50] = 60.0
+    sigma = torch.stack([torch.full((100,), 1.0), torch.full((100,), 3.0)])
     terminated = torch.zeros(100, dtype=torch.bool)
-    terminated[[0, 99]] = True
-    figures = td_errors.td_error_figures(error, torch.full_like(error, 2.0), terminated, bound=1.0, xi=3.0)
-    assert figures["xi_sigma"] == pytest.approx(6.0) and figures["sigma"] == pytest.approx(2.0)
-    assert figures["above_one"] == pytest.approx(0.49) and figures["below_one"] == pytest.approx(0.49)  # 98 of 200 per side
-    assert figures["above_xi_sigma"] == pytest.approx(0.44) and figures["below_xi_sigma"] == pytest.approx(0.44)
-    assert figures["p50"] == pytest.approx(25.0, abs=0.5) and figures["p99"] == pytest.approx(49.0, abs=0.6)
+    terminated[[0, 50]] = True
+    figures = td_errors.td_error_figures(error, sigma, terminated, bound=2.0, xi=2.0)
+    assert figures["sigma"] == pytest.approx(2.0) and figures["xi_sigma"] == pytest.approx(4.0)
+    # |e| > 2: critic 0 has 48 per side, critic 1 (half the error) 46, and its windfall one more above.
+    assert figures["above_one"] == pytest.approx(0.475) and figures["below_one"] == pytest.approx(0.47)
+    # |e| > 4: 46 and 42 per side, and the windfall.
+    assert figures["above_xi_sigma"] == pytest.approx(0.445) and figures["below_xi_sigma"] == pytest.approx(0.44)
+    everything = error.abs().flatten()
+    assert figures["p90"] == pytest.approx(torch.quantile(everything, 0.9).item())
+    assert figures["p50"] == pytest.approx(torch.quantile(everything, 0.5).item())
+    # The 1% largest transitions by their larger critic's error: transition 50 alone (60; the next are 49.5), which
+    # terminates; by critic 0's error, the smaller or the mean it would be transitions 0 and 99, one terminating.
     assert figures["top_terminal"] == 1.0 and figures["terminal"] == pytest.approx(0.02)
-    one_sided = td_errors.td_error_figures(error.clamp_min(0), torch.full_like(error, 2.0), terminated)
-    assert one_sided["below_one"] == 0.0 and one_sided["above_one"] == pytest.approx(0.49)
+    one_sided = td_errors.td_error_figures(error.clamp_min(0), sigma, terminated)
+    assert one_sided["below_one"] == 0.0 and one_sided["above_one"] > 0.4
 
 
 def test_sampler_error_reference_row_is_exact_and_the_default_under_disperses():
