@@ -65,15 +65,9 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
     batch = buffer[torch.randint(len(buffer), (args.batch,))]
     with torch.no_grad():
         # Eq. 11's target as VDRLLoss.value_loss draws it (one per transition, before any target_clip).
-        target = batch.select(*loss.sample_selection.in_keys, strict=False).copy()
-        loss.sample_selection.value_estimator = loss.value_estimator
-        online_policy = loss.target_policy == "online"
-        loss.sample_selection(target, value_params=loss.target_value_network_params,
-                              actor_params=loss.actor_network_params if online_policy else loss.target_actor_network_params,
-                              alpha=loss._alpha if loss.entropy else None, randomness=loss.vmap_randomness)
-        y = target.get(loss.tensor_keys.value_target)
-        if loss.sample_selection.selection == "independent":
-            y = y.movedim(-2, 0)  # [N, B, 1]: one target per critic
+        target = loss.draw_targets(batch.select(*loss.sample_selection.in_keys, strict=False).copy())
+        independent = loss.sample_selection.selection == "independent"  # then [N, B, 1]: one target per critic
+        y, _ = loss._prepared_target(target.get(loss.tensor_keys.value_target), independent, None, "the target return")
         observation, action = batch["observation"], batch["action"]
         centre = loss._chain_centre(observation, action)  # [N, B, 1]
         draws = ensemble_sample(loss.critic, loss.value_network_params.detach(), observation, action, 16,

@@ -529,8 +529,6 @@ class VDRLLoss(LossModule):
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Eq. 10 on the eq. 11 target, summed over the critics; per element ``[*batch]`` before reduction."""
         keys = self.tensor_keys
-        # The estimator the loss holds now: make_value_estimator's, or one assigned to loss.value_estimator.
-        self.sample_selection.value_estimator = self.value_estimator
         batch_size = tensordict.batch_size
         draws = self.targets_per_transition
         target_td = tensordict.select(*self.sample_selection.in_keys, strict=False)
@@ -538,13 +536,7 @@ class VDRLLoss(LossModule):
             # M targets per transition, a leading batch dimension: every draw of a', of the target chains and of
             # eq. 10's (t, epsilon) below is independent across it.
             target_td = target_td.expand(draws, *batch_size).clone()
-        self.sample_selection(
-            target_td,
-            value_params=self.target_value_network_params,
-            actor_params=self.target_actor_network_params if self.target_policy == "target" else self.actor_network_params,
-            alpha=self._alpha if self.entropy else None,
-            randomness=self.vmap_randomness,
-        )
+        self.draw_targets(target_td)
         independent = self.sample_selection.selection == "independent"
         valid = self._valid(tensordict, batch_size)
         # [M, *batch, 1] with M draws, else [*batch, 1]; [N, ...] first with independent selection
@@ -581,6 +573,21 @@ class VDRLLoss(LossModule):
         if weights is not None:
             info["td_error"] = self._td_error(observation, action, target)
         return self._reduce_loss(loss, tensordict, weights=weights), info
+
+    def draw_targets(self, target_td: TensorDictBase) -> TensorDictBase:
+        """Writes eq. 11's sampled target (and, with ``location_target="expected"``, its expected-value counterpart) into
+        ``target_td`` with the loss's own target critics, eq. 11 policy (``target_policy``), temperature and estimator,
+        as :meth:`value_loss` fits it (before any ``target_clip``); ``[*batch, N, 1]`` with ``selection="independent"``.
+        Also what ``benchmarks/td_errors.py`` measures the TD errors against."""
+        # The estimator the loss holds now: make_value_estimator's, or one assigned to loss.value_estimator.
+        self.sample_selection.value_estimator = self.value_estimator
+        return self.sample_selection(
+            target_td,
+            value_params=self.target_value_network_params,
+            actor_params=self.target_actor_network_params if self.target_policy == "target" else self.actor_network_params,
+            alpha=self._alpha if self.entropy else None,
+            randomness=self.vmap_randomness,
+        )
 
     def _prepared_target(
         self, value: torch.Tensor, independent: bool, valid: torch.Tensor | None, what: str
