@@ -46,6 +46,7 @@ def test_default_config_is_valid_and_fast_to_check():
         ("diffusion.max_beta=1.0", "diffusion.max_beta"),
         ("algo.coupling=paired", "algo.coupling"),
         ("algo.denoising_coupling=paired", "algo.denoising_coupling"),
+        ("algo.actor_coupling=paired", "algo.actor_coupling"),
         ("algo.antithetic_noise=2", "algo.antithetic_noise"),
         ("diffusion.location_head=maybe", "diffusion.location_head"),
         ("diffusion.location_regression=-0.5", "diffusion.location_regression"),
@@ -231,6 +232,12 @@ def test_learned_reverse_variance_builds_a_denoiser_with_a_variance_output():
 def test_denoising_coupling_reaches_the_loss():
     assert _built_loss("env=InvertedPendulum").denoising_coupling == "independent"
     assert _built_loss("env=InvertedPendulum", "algo.denoising_coupling=shared").denoising_coupling == "shared"
+
+
+def test_actor_coupling_reaches_the_loss():
+    assert _built_loss("env=InvertedPendulum").actor_coupling == "shared"  # null: as algo.coupling
+    loss = _built_loss("env=InvertedPendulum", "algo.actor_coupling=independent")
+    assert loss.actor_coupling == "independent" and loss.coupling == "shared"
 
 
 def test_actor_value_median_reaches_the_loss():

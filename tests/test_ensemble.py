@@ -1,4 +1,6 @@
 """The batched ensemble (the fast path) against torch.vmap over to_module (the plain reference path)."""
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -7,7 +9,7 @@ from torch import nn
 from torchrl_vdrl import DenoisingMLP, DiffusionCritic, NoiseSchedule, VDRLLoss
 from torchrl_vdrl.ensemble import ensemble_denoising_loss, ensemble_location, ensemble_sample
 
-from .conftest import make_batch, make_tanh_actor
+from .conftest import make_batch, make_deterministic_actor, make_tanh_actor
 
 
 def _members(activation=nn.Mish, variance="posterior"):
@@ -243,6 +245,42 @@ def test_vdrl_loss_passes_its_denoising_coupling_to_eq_10(denoising_coupling):
         assert max(differences) > 1e-4
     with pytest.raises(ValueError, match="denoising_coupling 'paired'"):
         VDRLLoss(make_tanh_actor(3, 2), critic, denoising_coupling="paired")
+
+
+def test_actor_coupling_penalises_the_spread_in_eq_13_and_leaves_eq_11_alone():
+    """Two identical critics: with shared noise eq. 13's min over them is one exact draw of either (its mean the
+    critics' mean), with ``actor_coupling="independent"`` the min of two independent draws, ~0.56 sigma below it;
+    eq. 11's target and eq. 10's loss are the same draws with either actor coupling."""
+    torch.manual_seed(0)
+    critic = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(4))
+    for layer in (critic.denoiser.body[-1], critic.denoiser.location_net[-1]):
+        nn.init.normal_(layer.weight, std=0.3)
+    critic.normalizer.update_(torch.randn(64, 1) * 5)
+    twin = DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(4))
+    twin.denoiser.load_state_dict(critic.denoiser.state_dict())
+    actor = make_deterministic_actor(3, 2)  # a fixed action per state: the per-state law is the critics' alone
+    losses = {c: VDRLLoss(actor, copy.deepcopy([critic, twin]), entropy=False, actor_coupling=c)  # own normalisers
+              for c in ("shared", "independent")}
+    for loss in losses.values():
+        loss.make_value_estimator(gamma=0.99)
+    assert losses["shared"].actor_coupling == "shared" and losses["independent"].coupling == "shared"
+    batch = make_batch(16, 3, 2)
+    obs = batch["observation"]
+    action = actor(batch.select("observation").clone())["action"]
+    draws = ensemble_sample(losses["shared"].critic, losses["shared"].value_network_params.detach(), obs, action, 4000,
+                            coupling="independent")[0].squeeze(-1)  # [K, B]: critic 0's law per state
+    mean, sigma = draws.mean(0), draws.std(0)
+    values = {c: torch.stack([loss.actor_loss(batch)[1]["q_estimate"] for _ in range(800)]) for c, loss in losses.items()}
+    shift = {c: ((v.mean(0) - mean) / sigma).mean().item() for c, v in values.items()}
+    assert abs(shift["shared"]) < 0.05  # an unbiased draw of each critic
+    assert -0.68 < shift["independent"] < -0.44  # E[min of two] = mean - sigma / sqrt(pi) for a Gaussian law
+    outputs = {}
+    for c, loss in losses.items():
+        torch.manual_seed(1)
+        outputs[c] = loss.value_loss(batch.clone())
+    assert torch.equal(outputs["shared"][0], outputs["independent"][0])
+    with pytest.raises(ValueError, match="actor_coupling 'paired'"):
+        VDRLLoss(make_tanh_actor(3, 2), critic, actor_coupling="paired")
 
 
 def test_vdrl_loss_passes_antithetic_noise_to_eq_10(monkeypatch):

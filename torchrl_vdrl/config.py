@@ -125,6 +125,8 @@ def validate_config(cfg: Any) -> None:
     if cfg.algo.name == "vdrl":
         _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
         _check(cfg, "algo.coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
+        if cfg.algo.get("actor_coupling") is not None:  # null: eq. 13 draws as eq. 11 does
+            _check(cfg, "algo.actor_coupling", lambda v: v in COUPLINGS, f"null or one of {COUPLINGS}")
         if "denoising_coupling" in cfg.algo:  # absent from runs saved before the key existed
             _check(cfg, "algo.denoising_coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
         if "antithetic_noise" in cfg.algo:  # absent from runs saved before the key existed

@@ -207,6 +207,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         num_value_nets=algo.num_value_nets,
         selection=algo.selection,
         coupling=algo.coupling,
+        actor_coupling=algo.get("actor_coupling"),  # absent from runs saved before the key existed
         denoising_coupling=algo.get("denoising_coupling", "independent"),  # absent from runs saved before the key
         antithetic_noise=algo.get("antithetic_noise", False),  # absent from runs saved before the key existed
         num_samples=algo.num_samples,

@@ -83,7 +83,10 @@ class VDRLLoss(LossModule):
       compounds it: on MDPs with known Q (``benchmarks/policy_evaluation.py``) the estimates settled far
       below the truth. Drawn from the same chain noise, each sample is still an exact draw of its critic,
       and the minimum only selects against the critics' disagreement, as TD3's clipped double Q does.
-      ``coupling="independent"`` gives the independent draws.
+      ``coupling="independent"`` gives the independent draws. ``actor_coupling`` sets eq. 13's draws apart
+      from eq. 11's: with independent draws there, the actor's min of one sample per critic sits below the
+      critics' mean by a multiple of their spread, a penalty on the actions the critics are unsure of, while
+      the critics' own targets (eq. 11, shared) stay unbiased.
     - return normalisation and x_0 clipping live in :class:`DiffusionCritic`, the denoiser's learned
       location m(s, a) (the second fix of the known-Q benchmark) in :class:`DenoisingMLP`.
 
@@ -102,6 +105,10 @@ class VDRLLoss(LossModule):
             :class:`SampleSelectionTarget`).
         coupling: ``"shared"``: the N critics sample from the same chain noise, in the target, the actor
             loss and ``q_estimate`` (see above); ``"independent"``: separate noise per critic.
+        actor_coupling: eq. 13's coupling when it differs from eq. 11's (``None``: ``coupling``, in the actor loss
+            too). ``"independent"`` with ``coupling="shared"`` (ours, an ablation) draws the actor's samples from
+            separate noise per critic, so its min over critics is a pessimism scaled by their spread, and leaves
+            eq. 11's target, and so the critics' estimate, as ``coupling`` draws it.
         denoising_coupling: how eq. 10's noise level t and noise epsilon are drawn for the N critics:
             ``"independent"`` (one draw per critic, as N separately trained DDPMs would draw them) or ``"shared"``
             (ours, an ablation: one draw for all, common random numbers, so that the critics' stochastic gradients
@@ -242,6 +249,7 @@ class VDRLLoss(LossModule):
         num_value_nets: int = 2,
         selection: str = "min",
         coupling: str = "shared",
+        actor_coupling: str | None = None,
         denoising_coupling: str = "independent",
         antithetic_noise: bool = False,
         num_samples: int = 1,
@@ -278,6 +286,8 @@ class VDRLLoss(LossModule):
         if actor_value not in ACTOR_VALUES:
             raise ValueError(f"Unknown actor_value {actor_value!r}; allowed are {ACTOR_VALUES}.")
         check_coupling(coupling)
+        if actor_coupling is not None:
+            check_coupling(actor_coupling, "actor_coupling")
         check_coupling(denoising_coupling, "denoising_coupling")
         if not isinstance(antithetic_noise, bool):
             raise ValueError(f"antithetic_noise must be True or False, got {antithetic_noise!r}.")
@@ -315,6 +325,7 @@ class VDRLLoss(LossModule):
             )
         self.location_target = location_target
         self.coupling = coupling
+        self.actor_coupling = coupling if actor_coupling is None else actor_coupling
         self.denoising_coupling = denoising_coupling
         self.antithetic_noise = antithetic_noise
         self.num_value_nets = num_value_nets
@@ -648,7 +659,7 @@ class VDRLLoss(LossModule):
         else:
             values = ensemble_sample(
                 self.critic, params.detach(), observation, action, self.num_samples, target=target,
-                coupling=self.coupling, randomness=self.vmap_randomness,
+                coupling=self.actor_coupling, randomness=self.vmap_randomness,
             ).mean(1)
         q_estimate = values.min(0).values.squeeze(-1)  # Eq. 13: min over critics (of the MC mean, the locations or medians)
         loss = -q_estimate

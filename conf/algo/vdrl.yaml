@@ -3,6 +3,7 @@ name: vdrl
 num_value_nets: 2      # paper: double value diffusion
 selection: min         # paper: eq. 11 sample selection (mean | independent | lower_mean for ablations)
 coupling: shared       # ours: the critics' samples share their chain noise (independent: separate draws)
+actor_coupling: null   # ours: eq. 13's coupling when not eq. 11's (independent: the actor's min penalises the critics' spread)
 denoising_coupling: independent  # ours: eq. 10's (t, epsilon) drawn per critic (shared: one draw for all, an ablation)
 antithetic_noise: false  # ours: eq. 10 scores each (t, epsilon) also at -epsilon (antithetic pairs: same objective, less gradient noise)
 num_samples: 1         # ours: Monte-Carlo draws per critic in the actor loss (eq. 13)
