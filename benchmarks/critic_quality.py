@@ -49,18 +49,9 @@ from torchrl.modules import TanhNormal
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchrl_vdrl.checkpoint import checkpoint_dir, load_checkpoint  # noqa: E402
 from torchrl_vdrl.denoiser import has_location_head  # noqa: E402
 from torchrl_vdrl.ensemble import ensemble_location, ensemble_sample  # noqa: E402
-from torchrl_vdrl.factories import (  # noqa: E402
-    make_actor,
-    make_critic,
-    make_env,
-    make_loss,
-    make_q_estimate,
-    make_replay_buffer,
-    q_network_values,
-)
+from torchrl_vdrl.factories import load_trained, make_q_estimate, q_network_values  # noqa: E402
 from torchrl_vdrl.loss import VDRLLoss  # noqa: E402
 from torchrl_vdrl.policy import sample_action  # noqa: E402
 
@@ -157,12 +148,7 @@ def policy_figures(cfg, loss, actor, params, states: torch.Tensor, draws: int = 
 
 def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
     torch.manual_seed(args.seed)
-    cpu = torch.device("cpu")
-    env = make_env(cfg, 0)
-    actor = make_actor(cfg, env, cpu)
-    loss, _ = make_loss(cfg, actor, make_critic(cfg, env, cpu))
-    buffer = make_replay_buffer(cfg, cpu)
-    loss.load_state_dict(load_checkpoint(checkpoint_dir(run_dir) / f"step_{step:012d}", buffer)["loss"])
+    loss, actor, buffer = load_trained(cfg, run_dir, step)
     alpha = float(loss.log_alpha.detach().exp()) if hasattr(loss, "log_alpha") else 0.0
     params = loss.actor_network_params.detach()
 

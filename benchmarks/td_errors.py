@@ -30,10 +30,8 @@ from omegaconf import OmegaConf
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchrl_vdrl.checkpoint import checkpoint_dir, load_checkpoint  # noqa: E402
 from torchrl_vdrl.ensemble import ensemble_sample  # noqa: E402
-from torchrl_vdrl.factories import make_actor, make_critic, make_env, make_loss, make_replay_buffer  # noqa: E402
-from torchrl_vdrl.loss import VDRLLoss  # noqa: E402
+from torchrl_vdrl.factories import load_trained  # noqa: E402
 
 
 def td_error_figures(error: torch.Tensor, sigma: torch.Tensor, terminated: torch.Tensor, bound: float = 1.0,
@@ -54,14 +52,10 @@ def td_error_figures(error: torch.Tensor, sigma: torch.Tensor, terminated: torch
 
 
 def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
-    torch.manual_seed(args.seed)
-    cpu = torch.device("cpu")
-    env = make_env(cfg, 0)
-    loss, _ = make_loss(cfg, make_actor(cfg, env, cpu), make_critic(cfg, env, cpu))
-    if not isinstance(loss, VDRLLoss):
+    if cfg.algo.name != "vdrl":
         raise SystemExit(f"{run_dir} is a {cfg.algo.name} run: this benchmark reads VDRL's diffusion critics.")
-    buffer = make_replay_buffer(cfg, cpu)
-    loss.load_state_dict(load_checkpoint(checkpoint_dir(run_dir) / f"step_{step:012d}", buffer)["loss"])
+    torch.manual_seed(args.seed)
+    loss, _, buffer = load_trained(cfg, run_dir, step)
     batch = buffer[torch.randint(len(buffer), (args.batch,))]
     with torch.no_grad():
         # Eq. 11's target as VDRLLoss.value_loss draws it (one per transition, before any target_clip).

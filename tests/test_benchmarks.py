@@ -165,3 +165,25 @@ def test_denoising_noise_benchmark_measures_less_gradient_noise_with_antithetic_
     noise = {draw: bench.gradient_noise(*args, draw, repeats=32) for draw in bench.DRAWS}
     assert noise["antithetic"] < 0.35 * noise["plain"]
     assert 0.3 * noise["plain"] < noise["two independent"] < 0.8 * noise["plain"]
+
+
+def test_a_trained_run_loads_with_its_checkpoint_weights_and_buffer(tiny_run):
+    """What the diagnostics read a run from (``load_trained``): the loss holds the checkpoint's weights, not a fresh
+    initialisation, and the buffer its transitions; ``td_errors.measure`` reads them end to end."""
+    from argparse import Namespace
+
+    from omegaconf import OmegaConf
+
+    from torchrl_vdrl.checkpoint import checkpoint_dir, read_state
+    from torchrl_vdrl.factories import load_trained
+
+    cfg = OmegaConf.load(tiny_run.dir / "config.yaml")
+    loss, actor, buffer = load_trained(cfg, tiny_run.dir, 400)
+    saved = read_state(checkpoint_dir(tiny_run.dir) / "step_000000000400")["loss"]
+    restored = loss.state_dict()
+    assert saved.keys() == restored.keys()
+    assert all(torch.equal(restored[key], value) for key, value in saved.items())
+    assert len(buffer) == 400 and buffer[torch.arange(400)]["next", "reward"].abs().sum() > 0
+    assert actor.spec["action"].shape[-1] == loss.critic.denoiser.action_dim
+    figures = load_benchmark("td_errors").measure(cfg, tiny_run.dir, 400, Namespace(seed=0, batch=64, xi=3.0))
+    assert all(torch.isfinite(torch.tensor(value)) for value in figures.values()) and figures["sigma"] > 0

@@ -6,6 +6,7 @@ Hydra themselves. The config layout is documented in ``conf/config.yaml`` and th
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any
 
 import torch
@@ -41,6 +42,7 @@ from torchrl.objectives import (
 )
 
 from .activations import Mish
+from .checkpoint import PREFIX, checkpoint_dir, load_checkpoint
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP
 from .loss import VDRLLoss
@@ -303,3 +305,18 @@ def make_collector(cfg: Any, policy: TensorDictModule, total_frames: int, init_r
         device=device,
         storing_device=device,
     )
+
+
+def load_trained(cfg: Any, run_dir: str | os.PathLike, step: int) -> tuple[LossModule, TensorDictModule, TensorDictReplayBuffer]:
+    """A run's loss with the weights of its checkpoint at frame ``step``, its actor and its replay buffer, on CPU:
+    what the diagnostics in ``benchmarks/`` read a trained run from (``cfg`` is the run's saved config)."""
+    cpu = torch.device("cpu")
+    env = make_env(cfg, 0)
+    try:
+        actor = make_actor(cfg, env, cpu)
+        loss, _ = make_loss(cfg, actor, make_critic(cfg, env, cpu))
+    finally:
+        env.close()
+    buffer = make_replay_buffer(cfg, cpu)
+    loss.load_state_dict(load_checkpoint(checkpoint_dir(run_dir) / f"{PREFIX}{step:012d}", buffer)["loss"])
+    return loss, actor, buffer
