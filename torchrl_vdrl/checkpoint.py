@@ -34,6 +34,11 @@ def checkpoint_dir(run_dir: str | os.PathLike) -> Path:
     return Path(run_dir) / "checkpoints"
 
 
+def checkpoint_path(run_dir: str | os.PathLike, step: int) -> Path:
+    """Where a run's checkpoint at frame ``step`` lives (whether or not it exists)."""
+    return checkpoint_dir(run_dir) / f"{PREFIX}{step:012d}"
+
+
 def list_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
     """Complete checkpoints of a run, oldest first."""
     root = checkpoint_dir(run_dir)
@@ -102,7 +107,7 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, state: dict[str, Any]
     root.mkdir(parents=True, exist_ok=True)
     for stale in root.glob("*.tmp"):
         shutil.rmtree(stale, ignore_errors=True)
-    final = root / f"{PREFIX}{step:012d}"
+    final = checkpoint_path(run_dir, step)
     tmp = root / f"{final.name}.tmp"
     tmp.mkdir()
     torch.save(state, tmp / "state.pt")

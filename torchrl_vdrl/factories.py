@@ -42,7 +42,7 @@ from torchrl.objectives import (
 )
 
 from .activations import Mish
-from .checkpoint import PREFIX, checkpoint_dir, load_checkpoint
+from .checkpoint import checkpoint_path, load_checkpoint
 from .critic import DiffusionCritic
 from .denoiser import DenoisingMLP
 from .loss import VDRLLoss
@@ -318,5 +318,5 @@ def load_trained(cfg: Any, run_dir: str | os.PathLike, step: int) -> tuple[LossM
     finally:
         env.close()
     buffer = make_replay_buffer(cfg, cpu)
-    loss.load_state_dict(load_checkpoint(checkpoint_dir(run_dir) / f"{PREFIX}{step:012d}", buffer)["loss"])
+    loss.load_state_dict(load_checkpoint(checkpoint_path(run_dir, step), buffer)["loss"])
     return loss, actor, buffer
