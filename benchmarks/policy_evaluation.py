@@ -69,6 +69,8 @@ VARIANTS = {
     "antithetic": {"loss": {"antithetic_noise": True}},  # eq. 10's epsilon paired with -epsilon (antithetic variates)
     "no_location": {"denoiser": {"location_head": False}},  # the denoiser without its location m(s, a)
     "independent": {"loss": {"coupling": "independent"}},  # separate chain noise per critic
+    # eq. 11's min scaled 4x about the critics' mean (TOP's tunable pessimism): with shared noise, 4x their disagreement
+    "pessimism4": {"loss": {"pessimism": 4.0}},
     "previous": {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}},  # before issue #10
     "anchored": {"critic": {"location_regression": 1.0}},  # eq. 10 plus the location's squared error
     "anchored_w01": {"critic": {"location_regression": 0.1}},  # the same at w = 0.1 (the InvertedPendulum runs' weight)

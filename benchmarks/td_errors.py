@@ -13,7 +13,12 @@ return draws. The TD error is e = y - c_i(s, a), in raw return units. Printed pe
 - ``beyond 1``: the share of errors with |e| > 1, what a fixed bound at one return unit moves (``algo.target_clip=1``,
   TorchRL's Huber loss at 1 for SAC), split into ``above`` (windfalls, y > c + 1) and ``below`` (losses);
 - ``beyond xi sigma``: the same for DSAC-T's bound, b = xi * sigma;
-- ``terminal``: the share of terminating transitions among the 1% largest errors, against the batch's.
+- ``terminal``: the share of terminating transitions among the 1% largest errors, against the batch's;
+- ``min's pessimism: shared / independent``: E[mean_i Z_i - min_i Z_i] over one draw per target critic at (s', a'),
+  a' from the target policy, with the critics' chains on shared noise (what eq. 11's min takes off the target under
+  ``algo.coupling=shared``: the critics' disagreement) and on independent noise (the disagreement and ~0.56 of the
+  spread), 16 draws each; their ratio is the ``algo.pessimism`` at which shared draws take as much off as independent
+  ones.
 
 Writes ``<run dir>/td_errors.json``.
 """
@@ -32,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from torchrl_vdrl.ensemble import ensemble_sample  # noqa: E402
 from torchrl_vdrl.factories import load_trained  # noqa: E402
+from torchrl_vdrl.policy import sample_action  # noqa: E402
 
 
 def td_error_figures(error: torch.Tensor, sigma: torch.Tensor, terminated: torch.Tensor, bound: float = 1.0,
@@ -48,6 +54,22 @@ def td_error_figures(error: torch.Tensor, sigma: torch.Tensor, terminated: torch
     for name, b in (("one", bound), ("xi_sigma", scale_bound)):
         figures[f"above_{name}"] = (error > b).float().mean().item()
         figures[f"below_{name}"] = (error < -b).float().mean().item()
+    return figures
+
+
+@torch.no_grad()
+def selection_pessimism(loss, batch, draws: int = 16) -> dict[str, float]:
+    """E[mean_i Z_i - min_i Z_i] of one draw per target critic at (s', a' ~ target policy), in raw return units, for
+    each chain coupling: what eq. 11's min (``pessimism=1``) takes off the target under it."""
+    selection = loss.sample_selection
+    next_td = batch.get("next").select(*selection.actor_network.in_keys, strict=False).copy()
+    with loss.target_actor_network_params.to_module(selection.actor_network, preserve_module_state=False):
+        next_action, _ = sample_action(selection.actor_network, next_td, selection.action_key, with_log_prob=False)
+    figures = {}
+    for coupling in ("shared", "independent"):
+        z = ensemble_sample(loss.critic, loss.target_value_network_params, batch["next", "observation"], next_action,
+                            draws, target=True, coupling=coupling, randomness=loss.vmap_randomness)  # [N, draws, B, 1]
+        figures[f"pessimism_{coupling}"] = (z.mean(0) - z.min(0).values).mean().item()
     return figures
 
 
@@ -69,7 +91,7 @@ def measure(cfg, run_dir: Path, step: int, args) -> dict[str, float]:
     error = (y - centre).squeeze(-1)
     figures = td_error_figures(error, draws.std(1).squeeze(-1), batch["next", "terminated"].reshape(-1),
                                xi=args.xi)
-    return {"scale": loss.return_normalizer.scale.item(), **figures}
+    return {"scale": loss.return_normalizer.scale.item(), **figures, **selection_pessimism(loss, batch)}
 
 
 def main() -> None:
@@ -83,13 +105,14 @@ def main() -> None:
     cfg = OmegaConf.load(args.run_dir / "config.yaml")
     rows = {}
     print(f"| frames | \\|e\\| p50 / p90 / p99 | sigma | beyond 1: above / below | beyond {args.xi:g} sigma: above / below "
-          f"| terminal: top 1% / all |")
-    print("|---|---|---|---|---|---|")
+          f"| terminal: top 1% / all | min's pessimism: shared / independent |")
+    print("|---|---|---|---|---|---|---|")
     for step in args.steps:
         r = rows[step] = measure(cfg, args.run_dir, step, args)
         print(f"| {step} | {r['p50']:.2f} / {r['p90']:.2f} / {r['p99']:.2f} | {r['sigma']:.2f} | "
               f"{r['above_one']:.3f} / {r['below_one']:.3f} | {r['above_xi_sigma']:.3f} / {r['below_xi_sigma']:.3f} | "
-              f"{r['top_terminal']:.2f} / {r['terminal']:.3f} |", flush=True)
+              f"{r['top_terminal']:.2f} / {r['terminal']:.3f} | {r['pessimism_shared']:.3f} / "
+              f"{r['pessimism_independent']:.3f} |", flush=True)
     (args.run_dir / "td_errors.json").write_text(json.dumps(rows, indent=2))
 
 

@@ -187,3 +187,10 @@ def test_a_trained_run_loads_with_its_checkpoint_weights_and_buffer(tiny_run):
     assert actor.spec["action"].shape[-1] == loss.critic.denoiser.action_dim
     figures = load_benchmark("td_errors").measure(cfg, tiny_run.dir, 400, Namespace(seed=0, batch=64, xi=3.0))
     assert all(torch.isfinite(torch.tensor(value)) for value in figures.values()) and figures["sigma"] > 0
+    assert figures["pessimism_independent"] > figures["pessimism_shared"] > 0  # trained critics disagree a little
+    # Target critics made identical: on shared noise their draws agree (nothing off), independent ones still differ.
+    target = loss.target_value_network_params
+    for key, value in target.items(True, True):
+        value.data[1] = value.data[0]
+    twins = load_benchmark("td_errors").selection_pessimism(loss, buffer[torch.arange(64)])
+    assert twins["pessimism_shared"] == 0 and twins["pessimism_independent"] > 0.5 * figures["pessimism_independent"]

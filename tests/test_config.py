@@ -45,6 +45,8 @@ def test_default_config_is_valid_and_fast_to_check():
         ("algo.selection=max", "algo.selection"),
         ("diffusion.max_beta=1.0", "diffusion.max_beta"),
         ("algo.coupling=paired", "algo.coupling"),
+        ("algo.pessimism=-1", "algo.pessimism"),
+        ("algo.pessimism=.nan", "algo.pessimism"),
         ("algo.denoising_coupling=paired", "algo.denoising_coupling"),
         ("algo.actor_coupling=paired", "algo.actor_coupling"),
         ("algo.antithetic_noise=2", "algo.antithetic_noise"),
@@ -238,6 +240,13 @@ def test_actor_coupling_reaches_the_loss():
     assert _built_loss("env=InvertedPendulum").actor_coupling == "shared"  # null: as algo.coupling
     loss = _built_loss("env=InvertedPendulum", "algo.actor_coupling=independent")
     assert loss.actor_coupling == "independent" and loss.coupling == "shared"
+
+
+def test_pessimism_reaches_the_target():
+    assert _built_loss("env=InvertedPendulum").sample_selection.pessimism == 1.0  # eq. 11's min
+    assert _built_loss("env=InvertedPendulum", "algo.pessimism=4").sample_selection.pessimism == 4.0
+    with pytest.raises(ConfigError, match="algo.pessimism=2.0 scales eq. 11's min and needs algo.selection=min, got mean"):
+        validate_config(config("algo.pessimism=2.0", "algo.selection=mean"))
 
 
 def test_actor_value_median_reaches_the_loss():

@@ -134,6 +134,55 @@ def test_pessimism_of_the_min_follows_the_spread_only_for_independent_draws(coup
             assert gap == pytest.approx(-1 / torch.pi**0.5, abs=0.06)
 
 
+@pytest.mark.parametrize("pessimism", [0.0, 2.5, 4.0])
+def test_pessimism_scales_the_min_about_the_critics_mean_draw_for_draw(setup, pessimism):
+    """y's next value is mean - k (mean - min) of the same draws: 0 gives selection='mean', 1 eq. 11's min."""
+    critics, params, actor = setup
+    data = make_batch(64)
+
+    def target(**kwargs):
+        torch.manual_seed(5)
+        return SampleSelectionTarget(actor, critics[0], **kwargs)(data.clone(), value_params=params)["value_target"]
+
+    low, mean, scaled = target(), target(selection="mean"), target(pessimism=pessimism)
+    assert (mean - low).min() >= 0 and (mean - low).max() > 1.0  # the critics disagree: the scale has a lever
+    torch.testing.assert_close(scaled, mean - pessimism * (mean - low), rtol=1e-5, atol=1e-4)
+    assert target(pessimism=1.0).equal(low)  # the default is eq. 11's min itself
+
+
+@pytest.mark.parametrize("coupling", ["shared", "independent"])
+def test_pessimism_scales_only_the_critics_disagreement_with_shared_noise(coupling):
+    """Two critics with one law: with shared chain noise their samples agree, so no k takes anything off the target;
+    with independent draws k multiplies the min's ~0.56 sigma."""
+    critic, params = _spread_critics(10.0)
+    data = make_batch(4000)
+    data["next", "reward"].zero_()
+    gaps = {}
+    for k in (1.0, 3.0):
+        target = SampleSelectionTarget(make_deterministic_actor(), critic, coupling=coupling, pessimism=k)
+        mean = SampleSelectionTarget(make_deterministic_actor(), critic, coupling=coupling, selection="mean")
+        torch.manual_seed(0)
+        low = target(data.clone(), value_params=params)["value_target"]
+        torch.manual_seed(0)
+        gaps[k] = (mean(data.clone(), value_params=params)["value_target"] - low).mean().item()
+    if coupling == "shared":
+        assert gaps == {1.0: 0.0, 3.0: 0.0}
+    else:
+        assert gaps[1.0] > 2.0 and gaps[3.0] == pytest.approx(3 * gaps[1.0], rel=1e-4)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"pessimism": -0.5}, "pessimism must be a finite number >= 0, got -0.5"),
+    ({"pessimism": float("nan")}, "pessimism must be a finite number >= 0, got nan"),
+    ({"pessimism": True}, "pessimism must be a finite number >= 0, got True"),
+    ({"pessimism": 2.0, "selection": "mean"}, "pessimism=2.0 scales eq. 11's min and needs selection='min', got 'mean'"),
+])
+def test_bad_pessimism_is_refused_with_what_is_allowed(setup, kwargs, match):
+    critics, _, actor = setup
+    with pytest.raises(ValueError, match=match):
+        SampleSelectionTarget(actor, critics[0], **kwargs)
+
+
 def test_shared_noise_gives_each_member_its_own_exact_draw():
     """Coupling changes the joint law only: member i's shared-noise sample is critic i's own chain on that noise."""
     critics = [make_critic() for _ in range(2)]

@@ -125,6 +125,11 @@ def validate_config(cfg: Any) -> None:
     if cfg.algo.name == "vdrl":
         _check(cfg, "algo.selection", lambda v: v in SELECTION_RULES, f"one of {SELECTION_RULES}")
         _check(cfg, "algo.coupling", lambda v: v in COUPLINGS, f"one of {COUPLINGS}")
+        if "pessimism" in cfg.algo:  # absent from runs saved before the key existed
+            _check(cfg, "algo.pessimism", lambda v: _number(v) and 0 <= v < float("inf"), "a finite number >= 0")
+            if cfg.algo.pessimism != 1 and cfg.algo.selection != "min":
+                raise ConfigError(f"algo.pessimism={cfg.algo.pessimism!r} scales eq. 11's min and needs algo.selection=min, "
+                                  f"got {cfg.algo.selection}; set 1.0.")
         if cfg.algo.get("actor_coupling") is not None:  # null: eq. 13 draws as eq. 11 does
             _check(cfg, "algo.actor_coupling", lambda v: v in COUPLINGS, f"null or one of {COUPLINGS}")
         if "denoising_coupling" in cfg.algo:  # absent from runs saved before the key existed

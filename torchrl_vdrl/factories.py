@@ -208,6 +208,7 @@ def make_loss(cfg: Any, actor: ProbabilisticActor, critic: nn.Module) -> tuple[L
         critic,
         num_value_nets=algo.num_value_nets,
         selection=algo.selection,
+        pessimism=algo.get("pessimism", 1.0),  # absent from runs saved before the key existed
         coupling=algo.coupling,
         actor_coupling=algo.get("actor_coupling"),  # absent from runs saved before the key existed
         denoising_coupling=algo.get("denoising_coupling", "independent"),  # absent from runs saved before the key

@@ -103,6 +103,9 @@ class VDRLLoss(LossModule):
         selection: the target's selection rule, ``"min"`` (eq. 11), ``"mean"``, ``"independent"`` or ``"lower_mean"``
             (ours, after DSAC-T: one draw of the target critic whose mean over ``target_samples`` draws is lower; see
             :class:`SampleSelectionTarget`).
+        pessimism: k, eq. 11's min of samples scaled about the critics' mean, mean_i Z_i - k (mean_i Z_i - min_i Z_i), in
+            the target only (1: eq. 11 exactly; any other k, ours, needs ``selection="min"``; see
+            :class:`SampleSelectionTarget`). With shared coupling a pessimism about the critics' disagreement.
         coupling: ``"shared"``: the N critics sample from the same chain noise, in the target, the actor
             loss and ``q_estimate`` (see above); ``"independent"``: separate noise per critic.
         actor_coupling: eq. 13's coupling when it differs from eq. 11's (``None``: ``coupling``, in the actor loss
@@ -248,6 +251,7 @@ class VDRLLoss(LossModule):
         *,
         num_value_nets: int = 2,
         selection: str = "min",
+        pessimism: float = 1.0,
         coupling: str = "shared",
         actor_coupling: str | None = None,
         denoising_coupling: str = "independent",
@@ -365,7 +369,7 @@ class VDRLLoss(LossModule):
             self.register_buffer("target_entropy", torch.tensor(float(target_entropy)))
             self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
         self.__dict__["sample_selection"] = SampleSelectionTarget(
-            actor_network, critic, selection=selection, coupling=coupling, num_samples=target_samples,
+            actor_network, critic, selection=selection, pessimism=pessimism, coupling=coupling, num_samples=target_samples,
             value_estimator=self.value_estimator,
             **self._target_keys()
         )

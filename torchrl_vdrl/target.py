@@ -10,6 +10,7 @@ bootstraps from s'. The discounting itself is TorchRL's TD(0) value estimator, w
 """
 from __future__ import annotations
 
+import math
 from contextlib import nullcontext
 
 import torch
@@ -53,6 +54,15 @@ class SampleSelectionTarget(TensorDictModuleBase):
             so that the minimum selects against their disagreement, not against the return's spread;
             ``"independent"``: separate noise per critic. The paper does not say which; see
             ``torchrl_vdrl.ensemble`` for why it matters.
+        pessimism: k in y's next value mean_i Z_i - k (mean_i Z_i - min_i Z_i), with ``selection="min"`` only. 1 (the
+            default) is eq. 11's min exactly, 0 the critics' mean (``selection="mean"``). Any other k is ours, an ablation
+            after the tunable pessimism of TOP (Moskovitz et al., 2021: the twin critics' mean minus beta times half their
+            gap, TD3's clipped double Q at beta = 1): with ``coupling="shared"`` the N samples differ only by the
+            critics' disagreement, so k scales a pessimism about what the critics do not know, not about the return's
+            spread (which independent draws would add). Measured on the runs' own critics, independent draws take 3-12
+            times the shared min off the target on the pendulums and Hopper, 10-23 times on the known-Q chains; yet at
+            k = 4 the coin chain settles 6.9% low (the default +1.6%) and InvertedPendulum balances 3 seeds of 4 within
+            10k (independent draws 4, the default none; ``docs/results.md``).
         num_samples: K, the draws of each target critic whose mean stands for its Z_i(s', a') (1, eq. 11: one
             sample each). K > 1 is ours, an ablation: the target's noise from the critics' own spread falls as
             1 / sqrt(K), and with it the distribution the critic learns narrows toward the reward's randomness.
@@ -89,6 +99,7 @@ class SampleSelectionTarget(TensorDictModuleBase):
         *,
         selection: str = "min",
         coupling: str = "shared",
+        pessimism: float = 1.0,
         num_samples: int = 1,
         value_estimator: ValueEstimatorBase | None = None,
         action_key: NestedKey = "action",
@@ -107,6 +118,11 @@ class SampleSelectionTarget(TensorDictModuleBase):
         self.selection = selection
         check_coupling(coupling)
         self.coupling = coupling
+        if isinstance(pessimism, bool) or not (isinstance(pessimism, (int, float)) and 0 <= pessimism < math.inf):
+            raise ValueError(f"pessimism must be a finite number >= 0, got {pessimism!r}.")
+        if pessimism != 1 and selection != "min":
+            raise ValueError(f"pessimism={pessimism!r} scales eq. 11's min and needs selection='min', got {selection!r}.")
+        self.pessimism = float(pessimism)
         check_count("num_samples", num_samples)
         if selection == "lower_mean" and num_samples < 2:
             raise ValueError(f"selection='lower_mean' compares the critics' means over num_samples draws each; got "
@@ -130,9 +146,12 @@ class SampleSelectionTarget(TensorDictModuleBase):
         return [("next", key) for key in next_keys] + [keys.steps_to_next_obs]
 
     def select(self, next_samples: torch.Tensor) -> torch.Tensor:
-        """Applies the selection rule to ``[N, *batch, 1]`` values (eq. 11 for ``"min"``). ``"lower_mean"`` chooses
-        between draws in :meth:`forward`; on the locations of the expected-value target it takes their minimum, as
-        ``"min"`` does."""
+        """Applies the selection rule to ``[N, *batch, 1]`` values (eq. 11 for ``"min"``, scaled by ``pessimism``).
+        ``"lower_mean"`` chooses between draws in :meth:`forward`; on the locations of the expected-value target it takes
+        their minimum, as ``"min"`` does."""
+        if self.selection == "min" and self.pessimism != 1:
+            mean = next_samples.mean(0)
+            return mean - self.pessimism * (mean - next_samples.min(0).values)
         if self.selection in ("min", "lower_mean"):
             return next_samples.min(0).values
         if self.selection == "mean":
