@@ -58,17 +58,22 @@ def td_error_figures(error: torch.Tensor, sigma: torch.Tensor, terminated: torch
 
 
 @torch.no_grad()
-def selection_pessimism(loss, batch, draws: int = 16) -> dict[str, float]:
-    """E[mean_i Z_i - min_i Z_i] of one draw per target critic at (s', a' ~ target policy), in raw return units, for
-    each chain coupling: what eq. 11's min (``pessimism=1``) takes off the target under it."""
+def selection_pessimism(loss, batch, repeats: int = 16) -> dict[str, float]:
+    """E[mean_i Z_i - min_i Z_i] of eq. 11's draws at (s', a'), in raw return units, for each chain coupling: what the
+    min (``pessimism=1``) takes off the target under it. The draws are the loss's own: a' from its eq. 11 policy
+    (``target_policy``), each Z_i the mean of ``target_samples`` draws of target critic i with its statistics."""
     selection = loss.sample_selection
     next_td = batch.get("next").select(*selection.actor_network.in_keys, strict=False).copy()
-    with loss.target_actor_network_params.to_module(selection.actor_network, preserve_module_state=False):
+    actor_params = loss.target_actor_network_params if loss.target_policy == "target" else loss.actor_network_params
+    with actor_params.to_module(selection.actor_network, preserve_module_state=False):
         next_action, _ = sample_action(selection.actor_network, next_td, selection.action_key, with_log_prob=False)
+    observation = batch["next", selection.value_network.in_keys[0]]
+    k = selection.num_samples
     figures = {}
     for coupling in ("shared", "independent"):
-        z = ensemble_sample(loss.critic, loss.target_value_network_params, batch["next", "observation"], next_action,
-                            draws, target=True, coupling=coupling, randomness=loss.vmap_randomness)  # [N, draws, B, 1]
+        z = ensemble_sample(loss.critic, loss.target_value_network_params, observation, next_action, repeats * k,
+                            target=selection.target_statistics, coupling=coupling, randomness=loss.vmap_randomness)
+        z = z.unflatten(1, (repeats, k)).mean(2)  # [N, repeats, B, 1]: each Z_i as eq. 11 takes it
         figures[f"pessimism_{coupling}"] = (z.mean(0) - z.min(0).values).mean().item()
     return figures
 

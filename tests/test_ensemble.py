@@ -283,6 +283,29 @@ def test_actor_coupling_penalises_the_spread_in_eq_13_and_leaves_eq_11_alone():
         VDRLLoss(make_tanh_actor(3, 2), critic, actor_coupling="paired")
 
 
+def test_pessimism_moves_eq_11s_target_only():
+    """k scales eq. 11's min in the target that eq. 10 fits; eq. 13's actor value and the Q estimate keep their min."""
+    torch.manual_seed(0)
+    critics = [DiffusionCritic(DenoisingMLP(3, 2, (16, 16)), NoiseSchedule(4)) for _ in range(2)]
+    for critic in critics:  # critics that disagree: the min has something to scale
+        for layer in (critic.denoiser.body[-1], critic.denoiser.location_net[-1]):
+            nn.init.normal_(layer.weight, std=0.3)
+    critics[0].normalizer.update_(torch.randn(64, 1) * 5)
+    actor = make_tanh_actor(3, 2)
+    losses = {k: VDRLLoss(actor, copy.deepcopy(critics), pessimism=k) for k in (1.0, 4.0)}
+    losses[4.0].load_state_dict(losses[1.0].state_dict())  # the same critics, targets and actor
+    batch = make_batch(32, 3, 2)
+    outputs = {}
+    for k, loss in losses.items():
+        torch.manual_seed(1)
+        actor_loss = loss.actor_loss(batch.clone())[0]
+        estimate = loss.q_estimate(batch["observation"], batch["action"])
+        target = loss.draw_targets(batch.clone())["value_target"]
+        outputs[k] = actor_loss, estimate, target
+    assert torch.equal(outputs[1.0][0], outputs[4.0][0]) and torch.equal(outputs[1.0][1], outputs[4.0][1])
+    assert (outputs[4.0][2] < outputs[1.0][2] - 1e-4).any() and (outputs[4.0][2] <= outputs[1.0][2] + 1e-5).all()
+
+
 def test_vdrl_loss_passes_antithetic_noise_to_eq_10(monkeypatch):
     """The loss's switch reaches eq. 10's call (off by default), and a value other than a bool is refused."""
     import torchrl_vdrl.loss as loss_module

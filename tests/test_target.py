@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_vdrl import SampleSelectionTarget
-from torchrl_vdrl.ensemble import ensemble_sample
+from torchrl_vdrl.ensemble import ensemble_location, ensemble_sample
 
 from .conftest import make_batch, make_critic, make_deterministic_actor
 
@@ -150,6 +150,23 @@ def test_pessimism_scales_the_min_about_the_critics_mean_draw_for_draw(setup, pe
     assert target(pessimism=1.0).equal(low)  # the default is eq. 11's min itself
 
 
+def test_pessimism_scales_the_expected_value_target_on_the_locations_too(setup):
+    """The location regression's target (``location_target_key``) takes the same k about the locations' mean."""
+    critics, _, actor = setup
+    for critic in critics:  # locations that differ between the critics (they start at zero)
+        torch.nn.init.normal_(critic.denoiser.location_net[-1].weight, std=0.5)
+    params = TensorDict.from_modules(*[c.denoiser for c in critics])
+    data = make_batch(16)
+    out = SampleSelectionTarget(actor, critics[0], pessimism=4.0, location_target_key="location_target")(
+        data.clone(), value_params=params)
+    next_action = actor(data["next"].clone())["action"]
+    location = ensemble_location(critics[0], params, data["next", "observation"], next_action, target=True)
+    mean = location.mean(0)
+    expected = data["next", "reward"] + 0.99 * (mean - 4.0 * (mean - location.min(0).values))
+    torch.testing.assert_close(out["location_target"], expected)
+    assert (location.max(0).values - location.min(0).values).min() > 1e-3  # the critics' locations differ
+
+
 @pytest.mark.parametrize("coupling", ["shared", "independent"])
 def test_pessimism_scales_only_the_critics_disagreement_with_shared_noise(coupling):
     """Two critics with one law: with shared chain noise their samples agree, so no k takes anything off the target;
@@ -175,6 +192,7 @@ def test_pessimism_scales_only_the_critics_disagreement_with_shared_noise(coupli
     ({"pessimism": -0.5}, "pessimism must be a finite number >= 0, got -0.5"),
     ({"pessimism": float("nan")}, "pessimism must be a finite number >= 0, got nan"),
     ({"pessimism": True}, "pessimism must be a finite number >= 0, got True"),
+    ({"pessimism": float("inf")}, "pessimism must be a finite number >= 0, got inf"),
     ({"pessimism": 2.0, "selection": "mean"}, "pessimism=2.0 scales eq. 11's min and needs selection='min', got 'mean'"),
 ])
 def test_bad_pessimism_is_refused_with_what_is_allowed(setup, kwargs, match):

@@ -129,7 +129,7 @@ def validate_config(cfg: Any) -> None:
             _check(cfg, "algo.pessimism", lambda v: _number(v) and 0 <= v < float("inf"), "a finite number >= 0")
             if cfg.algo.pessimism != 1 and cfg.algo.selection != "min":
                 raise ConfigError(f"algo.pessimism={cfg.algo.pessimism!r} scales eq. 11's min and needs algo.selection=min, "
-                                  f"got {cfg.algo.selection}; set 1.0.")
+                                  f"got {cfg.algo.selection}; set algo.pessimism=1.0 or algo.selection=min.")
         if cfg.algo.get("actor_coupling") is not None:  # null: eq. 13 draws as eq. 11 does
             _check(cfg, "algo.actor_coupling", lambda v: v in COUPLINGS, f"null or one of {COUPLINGS}")
         if "denoising_coupling" in cfg.algo:  # absent from runs saved before the key existed

@@ -499,7 +499,8 @@ class PolicyEvaluation:
         """Per critic: ``bias`` and ``mae`` of Q_est - Q on the grid, ``relative_bias`` (bias / mean |Q|),
         ``grad_error`` (relative error of dQ_est/da), ``curvature`` (the estimate's mean d^2/da^2 over the true
         one: 1 is right, above 1 too concave, which narrows a Gaussian actor), ``pessimism`` (E[min_i] -
-        E[mean_i] of the target critics' values at the probe's next states). Diffusion critics add ``mean_pessimism``
+        E[mean_i] of the target critics' values at the probe's next states; for a diffusion critic times its loss's
+        ``pessimism`` k: what eq. 11's target takes off). Diffusion critics add ``mean_pessimism``
         (the same for the critics' means, each over the ``num_samples`` coupled draws: what a selection by the lower
         mean, ``selection="lower_mean"``, takes off; ``pessimism`` is eq. 11's min of one draw each), ``spread``
         (std of the samples at a grid point, averaged), ``residual`` (E[Z(s, a)] - E[y(s, a)] on the probe batch: how far the
@@ -565,7 +566,7 @@ class PolicyEvaluation:
                 lambda o, a: ensemble_sample(loss.critic, params, o, a, k, coupling=loss.coupling).mean(1).min(0).values[..., 0],
                 self.mdp, observation, action),
             "curvature": self._diffusion_curvature(loss, params, observation, action),
-            "pessimism": (next_z.min(0).values - next_z.mean(0)).mean().item(),
+            "pessimism": loss.sample_selection.pessimism * (next_z.min(0).values - next_z.mean(0)).mean().item(),
             "mean_pessimism": (next_z.mean(1).min(0).values - next_z.mean((0, 1))).mean().item(),
             "spread": samples.std(1).mean().item(),
             "residual": (probe_z[..., 0] - torch.stack(targets).mean(0)).mean().item(),

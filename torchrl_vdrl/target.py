@@ -59,10 +59,10 @@ class SampleSelectionTarget(TensorDictModuleBase):
             after the tunable pessimism of TOP (Moskovitz et al., 2021: the twin critics' mean minus beta times half their
             gap, TD3's clipped double Q at beta = 1): with ``coupling="shared"`` the N samples differ only by the
             critics' disagreement, so k scales a pessimism about what the critics do not know, not about the return's
-            spread (which independent draws would add). Measured on the runs' own critics, independent draws take 3-12
-            times the shared min off the target on the pendulums and Hopper, 10-23 times on the known-Q chains; yet at
-            k = 4 the coin chain settles 6.9% low (the default +1.6%) and InvertedPendulum balances 3 seeds of 4 within
-            10k (independent draws 4, the default none; ``docs/results.md``).
+            spread (which independent draws would add). Measured on the runs' own critics (``benchmarks/td_errors.py``),
+            independent draws take 2-8 times the shared min off the target on the pendulums and Hopper, 10-23 times on
+            the known-Q chains; yet at k = 4 the coin chain settles 6.9% low (the default +1.6%) and InvertedPendulum
+            balances 3 seeds of 4 within 10k (independent draws 4, the default none; ``docs/results.md``).
         num_samples: K, the draws of each target critic whose mean stands for its Z_i(s', a') (1, eq. 11: one
             sample each). K > 1 is ours, an ablation: the target's noise from the critics' own spread falls as
             1 / sqrt(K), and with it the distribution the critic learns narrows toward the reward's randomness.
@@ -121,7 +121,8 @@ class SampleSelectionTarget(TensorDictModuleBase):
         if isinstance(pessimism, bool) or not (isinstance(pessimism, (int, float)) and 0 <= pessimism < math.inf):
             raise ValueError(f"pessimism must be a finite number >= 0, got {pessimism!r}.")
         if pessimism != 1 and selection != "min":
-            raise ValueError(f"pessimism={pessimism!r} scales eq. 11's min and needs selection='min', got {selection!r}.")
+            raise ValueError(f"pessimism={pessimism!r} scales eq. 11's min and needs selection='min', got {selection!r}; "
+                             "set pessimism=1 or selection='min'.")
         self.pessimism = float(pessimism)
         check_count("num_samples", num_samples)
         if selection == "lower_mean" and num_samples < 2:

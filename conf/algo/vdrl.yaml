@@ -2,7 +2,7 @@
 name: vdrl
 num_value_nets: 2      # paper: double value diffusion
 selection: min         # paper: eq. 11 sample selection (mean | independent | lower_mean for ablations)
-pessimism: 1.0        # paper (eq. 11's min); ours otherwise: y's next value mean - k (mean - min), a TOP-style scale on the critics' disagreement
+pessimism: 1.0         # paper: eq. 11's min (ours otherwise: mean - k (mean - min), TOP's pessimism; shared noise: k x the critics' disagreement)
 coupling: shared       # ours: the critics' samples share their chain noise (independent: separate draws)
 actor_coupling: null   # ours: eq. 13's coupling when not eq. 11's (independent: the actor's min penalises the critics' spread)
 denoising_coupling: independent  # ours: eq. 10's (t, epsilon) drawn per critic (shared: one draw for all, an ablation)
