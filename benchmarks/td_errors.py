@@ -37,7 +37,6 @@ sys.path.insert(0, str(ROOT))
 
 from torchrl_vdrl.ensemble import ensemble_sample  # noqa: E402
 from torchrl_vdrl.factories import load_trained  # noqa: E402
-from torchrl_vdrl.policy import sample_action  # noqa: E402
 
 
 def td_error_figures(error: torch.Tensor, sigma: torch.Tensor, terminated: torch.Tensor, bound: float = 1.0,
@@ -63,10 +62,7 @@ def selection_pessimism(loss, batch, repeats: int = 16) -> dict[str, float]:
     min (``pessimism=1``) takes off the target under it. The draws are the loss's own: a' from its eq. 11 policy
     (``target_policy``), each Z_i the mean of ``target_samples`` draws of target critic i with its statistics."""
     selection = loss.sample_selection
-    next_td = batch.get("next").select(*selection.actor_network.in_keys, strict=False).copy()
-    actor_params = loss.target_actor_network_params if loss.target_policy == "target" else loss.actor_network_params
-    with actor_params.to_module(selection.actor_network, preserve_module_state=False):
-        next_action, _ = sample_action(selection.actor_network, next_td, selection.action_key, with_log_prob=False)
+    next_action, _ = selection.next_action(batch, loss.next_action_params)
     observation = batch["next", selection.value_network.in_keys[0]]
     k = selection.num_samples
     figures = {}

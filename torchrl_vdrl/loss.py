@@ -589,6 +589,12 @@ class VDRLLoss(LossModule):
             info["td_error"] = self._td_error(observation, action, target)
         return self._reduce_loss(loss, tensordict, weights=weights), info
 
+    @property
+    def next_action_params(self) -> TensorDictBase:
+        """The policy weights eq. 11's a' is drawn with: the Polyak target policy's, or the current one's
+        (``target_policy``)."""
+        return self.target_actor_network_params if self.target_policy == "target" else self.actor_network_params
+
     def draw_targets(self, target_td: TensorDictBase) -> TensorDictBase:
         """Writes eq. 11's sampled target (and, with ``location_target="expected"``, its expected-value counterpart) into
         ``target_td`` with the loss's own target critics, eq. 11 policy (``target_policy``), temperature and estimator,
@@ -599,7 +605,7 @@ class VDRLLoss(LossModule):
         return self.sample_selection(
             target_td,
             value_params=self.target_value_network_params,
-            actor_params=self.target_actor_network_params if self.target_policy == "target" else self.actor_network_params,
+            actor_params=self.next_action_params,
             alpha=self._alpha if self.entropy else None,
             randomness=self.vmap_randomness,
         )

@@ -159,6 +159,17 @@ class SampleSelectionTarget(TensorDictModuleBase):
             return next_samples.mean(0)
         return next_samples
 
+    def next_action(
+        self, tensordict: TensorDictBase, actor_params: TensorDictBase | None = None, *, with_log_prob: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """a' ~ pi'(. | s') at ``tensordict["next"]`` and its log-probability (``None`` without ``with_log_prob``), with
+        ``actor_params`` as the policy's weights (``None``: the actor module as it is)."""
+        next_td = tensordict.get("next").select(*self.actor_network.in_keys, strict=False).copy()
+        params_context = actor_params.to_module(self.actor_network, preserve_module_state=False) if actor_params is not None else nullcontext()
+        # a' ~ pi'(. | s'): the paper samples the next action (a' ~ pi_phi-bar), so exploration is on.
+        with params_context:
+            return sample_action(self.actor_network, next_td, self.action_key, with_log_prob=with_log_prob)
+
     @torch.no_grad()
     def forward(
         self,
@@ -178,11 +189,7 @@ class SampleSelectionTarget(TensorDictModuleBase):
             randomness: ``torch.vmap``'s randomness on the ensemble's reference path (``VDRLLoss`` passes its
                 ``vmap_randomness``); see :func:`~torchrl_vdrl.ensemble.ensemble_sample`.
         """
-        next_td = tensordict.get("next").select(*self.actor_network.in_keys, strict=False).copy()
-        params_context = actor_params.to_module(self.actor_network, preserve_module_state=False) if actor_params is not None else nullcontext()
-        # a' ~ pi'(. | s'): the paper samples the next action (a' ~ pi_phi-bar), so exploration is on.
-        with params_context:
-            next_action, next_log_prob = sample_action(self.actor_network, next_td, self.action_key, with_log_prob=alpha is not None)
+        next_action, next_log_prob = self.next_action(tensordict, actor_params, with_log_prob=alpha is not None)
         next_observation = tensordict.get(("next", self.value_network.in_keys[0]))
         lower_mean = self.selection == "lower_mean"
         draws_per_critic = self.num_samples + 1 if lower_mean else self.num_samples  # the target's own draw and K
