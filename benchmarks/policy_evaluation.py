@@ -71,6 +71,7 @@ VARIANTS = {
     "independent": {"loss": {"coupling": "independent"}},  # separate chain noise per critic
     # eq. 11's min scaled 4x about the critics' mean (TOP's tunable pessimism): with shared noise, 4x their disagreement
     "pessimism4": {"loss": {"pessimism": 4.0}},
+    "pessimism2.5": {"loss": {"pessimism": 2.5}},  # the same at k = 2.5 (the linear estimate's k for 5% on the coin chain)
     "previous": {"denoiser": {"location_head": False}, "loss": {"coupling": "independent"}},  # before issue #10
     "anchored": {"critic": {"location_regression": 1.0}},  # eq. 10 plus the location's squared error
     "anchored_w01": {"critic": {"location_regression": 0.1}},  # the same at w = 0.1 (the InvertedPendulum runs' weight)
