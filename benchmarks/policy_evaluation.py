@@ -13,7 +13,10 @@ over updates: the bias and mean absolute error of Q_est on a grid, the per-backu
 the sample spread, the action-gradient error, the curvature in a against the true one (what sets a Gaussian actor's
 width), the min-of-samples pessimism E[min] - E[mean] of the targets (and of the critics' means), and, on the coin
 chain, the mass at each of the two true return atoms. At the end, every figure is checked against the targets of
-issue #10 (``TARGETS`` below). Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
+issue #10 (the thresholds below ``VARIANTS``). A variant whose operator is not centred on Q^pi (eq. 11 read literally, one
+independent draw per target critic, on a stochastic return: the min of iid samples lies below their law's mean) is
+also checked against that operator's own fixed point, exact on the coin chains (``operator_fixed_point``): whether
+the critic estimates the value it is trained on, apart from what the equation asks of it. Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
 ``<out>/report.md`` and ``<out>/*.png``.
 """
 from __future__ import annotations
@@ -164,13 +167,43 @@ BASELINES = ("regression", "supervised")
 COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "mean_pessimism", "grad_error", "curvature", "mode_low", "mode_high", "between"]
 
 
+def operator_fixed_point(mdp_name: str, variant: str) -> float | None:
+    """Where eq. 11's operator, as the variant draws it, puts Q_est: its fixed point's bias in mean |Q|.
+
+    0 for shared chain noise or ``selection="mean"`` (identical critics then bootstrap from their common law, whose
+    fixed point is Q^pi); on the coin chains with independent draws, the exact fixed point of the min of independent
+    samples (``BimodalChain.independent_selection_q``), below Q^pi by the equation's own risk aversion. None where it
+    is not known: an MDP with a spread return other than the coin chains', or a variant whose target or loss
+    differs from eq. 10-11 in more than the draws' coupling and the pessimism k.
+    """
+    from torchrl_vdrl.known_q import MDPS
+
+    config = VARIANTS[variant]
+    loss = config.get("loss", {})
+    if set(config) - {"loss", "denoiser"} or set(loss) - {"coupling", "pessimism", "selection"}:
+        return None
+    selection, pessimism = loss.get("selection", "min"), loss.get("pessimism", 1.0)
+    if selection not in ("min", "mean"):
+        return None
+    if selection == "mean" or pessimism == 0 or loss.get("coupling", "shared") == "shared":
+        return 0.0
+    mdp = MDPS[mdp_name]()
+    if not hasattr(mdp, "independent_selection_q"):
+        return None if getattr(mdp, "policy_std", 0.0) > 0 else 0.0  # a point-mass return is its own fixed point
+    observation, action = mdp.grid()
+    q = mdp.q(observation, action)
+    fixed = mdp.independent_selection_q(observation, action, num_critics=2, pessimism=pessimism)
+    return ((fixed - q).mean() / q.abs().mean()).item()
+
+
 def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
     """Markdown tables of the final figures (mean ± std over seeds), the settled bias, and the target checks."""
     lines, checks = [], []
     for mdp in sorted({r["mdp"] for r in results}):
         seeds = sorted(r["seed"] for r in results if r["mdp"] == mdp)
         first = results[[r["mdp"] for r in results].index(mdp)]
-        header = [*COLUMNS, "settled relative_bias"]
+        fixed_points = {v: operator_fixed_point(mdp, v) for v in variants}
+        header = [*COLUMNS, "settled relative_bias", "eq. 11's fixed point"]
         lines += [f"\n### {mdp} ({len(seeds)} seeds, {first['history'][-1]['step']} updates, tau {first['tau']})\n",
                   "| critic | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
         for critic in [*variants, *BASELINES]:
@@ -179,6 +212,8 @@ def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
             cells = []
             for values in [*(_final(results, mdp, critic, key) for key in COLUMNS), _settled(results, mdp, critic, "relative_bias")]:
                 cells.append("" if not values else "{:+.3f} ± {:.3f}".format(*_mean_std(values)))
+            fixed = fixed_points.get(critic)
+            cells.append("" if fixed is None else f"{fixed:+.3f}")
             lines.append(f"| {critic} | " + " | ".join(cells) + " |")
         for when, figures in (("final", _final), ("settled", _settled)):
             regression = abs(statistics.fmean(figures(results, mdp, "regression", "relative_bias")))
@@ -202,6 +237,12 @@ def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
                     check("both modes", low >= need[0] and high >= need[1] and between <= BETWEEN_MASS,
                           f"mass {low:.2f} / {high:.2f} at the atoms, {between:.2f} between "
                           f"(>= {need[0]:.2f} / {need[1]:.2f}, <= {BETWEEN_MASS})")
+            for variant, fixed in fixed_points.items():
+                if fixed and figures(results, mdp, variant, "relative_bias"):  # the variant's operator is not centred on Q^pi: is Q_est where its own equation puts it?
+                    bias = statistics.fmean(figures(results, mdp, variant, "relative_bias"))
+                    check(f"|bias of {variant} against eq. 11's own fixed point| <= {RELATIVE_BIAS_DEFAULT:.0%}",
+                          abs(bias - fixed) <= RELATIVE_BIAS_DEFAULT,
+                          f"{bias:+.2%} of mean |Q|, the fixed point {fixed:+.2%}: {bias - fixed:+.2%} from it")
             if "mean" in variants and regression <= REGRESSION_WITHIN:
                 mean = statistics.fmean(figures(results, mdp, "mean", "relative_bias"))
                 check(f"|bias| selection=mean <= {RELATIVE_BIAS_MEAN:.0%}", abs(mean) <= RELATIVE_BIAS_MEAN, f"{abs(mean):.2%}")
@@ -231,6 +272,9 @@ def plot(results: list[dict], variants: list[str], out: Path) -> list[Path]:
                 line, = ax.plot(steps, mean, label=critic)
                 ax.fill_between(steps, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)],
                                 color=line.get_color(), alpha=0.2)
+                fixed = operator_fixed_point(mdp, critic) if key == "relative_bias" and critic in VARIANTS else None
+                if fixed:  # where the variant's own operator puts Q_est (dashed, in its colour)
+                    ax.axhline(fixed, color=line.get_color(), ls="--", lw=1, label=f"{critic}: eq. 11's fixed point")
             ax.axhline(1 if key == "curvature" else 0, color="k", lw=0.5)
             ax.set_title(title)
             ax.set_xlabel("updates")

@@ -194,3 +194,31 @@ def test_a_trained_run_loads_with_its_checkpoint_weights_and_buffer(tiny_run):
         value.data[1] = value.data[0]
     twins = load_benchmark("td_errors").selection_pessimism(loss, buffer[torch.arange(64)])
     assert twins["pessimism_shared"] == 0 and twins["pessimism_independent"] > 0.5 * figures["pessimism_independent"]
+
+
+def test_report_checks_independent_draws_against_eq11s_own_fixed_point_not_q():
+    benchmark = load_benchmark("policy_evaluation")
+    assert benchmark.operator_fixed_point("bimodal_chain", "default") == 0.0  # shared noise: Q^pi
+    assert benchmark.operator_fixed_point("bimodal_chain", "mean") == 0.0
+    assert benchmark.operator_fixed_point("bimodal_chain", "lower_mean4") is None  # not eq. 11's operator
+    assert benchmark.operator_fixed_point("linear_quadratic", "independent") == 0.0  # a point-mass return
+    assert benchmark.operator_fixed_point("linear_quadratic_noisy_policy", "independent") is None
+    coin = benchmark.operator_fixed_point("bimodal_chain", "independent")
+    assert coin == pytest.approx(-0.237, abs=1e-3)  # (0 - 0.99 - 1.715) / 3 of a mean |Q| of 3.80
+    assert benchmark.operator_fixed_point("bimodal_chain", "pessimism4") == 0.0  # k scales shared draws' disagreement
+    history = [{"step": 100 * (i + 1), "independent": {"relative_bias": b}, "regression": {"relative_bias": 0.001}}
+               for i, b in enumerate([-0.10, -0.20, -0.22, -0.23, -0.24, -0.24, -0.25, -0.24])]
+    results = [{"mdp": "bimodal_chain", "seed": 0, "tau": 0.1, "history": history, "variants": ["independent"]}]
+    tables, checks = benchmark.report(results, ["independent"])
+    fixed = [c for c in checks if "against eq. 11's own fixed point" in c]
+    assert fixed == [
+        "[PASS] bimodal_chain (final): |bias of independent against eq. 11's own fixed point| <= 5%: "
+        "-24.00% of mean |Q|, the fixed point -23.73%: -0.27% from it",
+        "[PASS] bimodal_chain (settled): |bias of independent against eq. 11's own fixed point| <= 5%: "
+        "-24.50% of mean |Q|, the fixed point -23.73%: -0.77% from it",
+    ]
+    row = next(line for line in tables.splitlines() if line.startswith("| independent |"))
+    assert row.endswith("| -0.245 ± 0.000 | -0.237 |")  # settled bias, then the fixed point's
+    history[-1]["independent"]["relative_bias"] = 0.0  # at Q^pi: 23.7% above where the equation puts it
+    assert [c for c in benchmark.report(results, ["independent"])[1] if "own fixed point" in c][0].startswith(
+        "[FAIL] bimodal_chain (final)")

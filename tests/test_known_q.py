@@ -151,3 +151,47 @@ def test_clipped_target_prices_a_rare_loss_at_the_huber_location_not_the_mean():
     final = run.run(400, 400)[-1]
     assert 0.6 < final["clipped"]["bias"] < 1.1
     assert abs(final["regression"]["bias"]) < 0.3
+
+
+def test_eq11_fixed_point_with_independent_draws_is_the_coin_chains_risk_averse_law():
+    """The min of two independent fair coins is the low one with probability 3/4, of two such draws 15/16: from
+    k steps to go the fixed point lies gamma^(k-1) c E[X_k] below Q^pi, E[X_2] = -1/2, E[X_3] = -7/8 (k = 1 does
+    not bootstrap). One draw, k = 0 (the mean) leave Q^pi."""
+    mdp = BimodalChain()
+    observation, action = mdp.grid()
+    steps = mdp._split(observation)[0]
+    gap = mdp.independent_selection_q(observation, action) - mdp.q(observation, action)
+    expected = torch.tensor([0.0, -0.5, -7 / 8])[steps - 1] * mdp.c * mdp.gamma ** (steps - 1).float()
+    torch.testing.assert_close(gap, expected, atol=1e-5, rtol=0)
+    for kwargs in ({"num_critics": 1}, {"pessimism": 0.0}):
+        torch.testing.assert_close(mdp.independent_selection_q(observation, action, **kwargs), mdp.q(observation, action))
+    with pytest.raises(ValueError, match="num_critics must be an integer >= 1, got 0"):
+        mdp.independent_selection_q(observation, action, num_critics=0)
+    with pytest.raises(ValueError, match="pessimism must be a finite number >= 0, got -1"):
+        mdp.independent_selection_q(observation, action, pessimism=-1)
+
+
+def test_eq11_fixed_point_matches_the_operator_applied_to_sampled_returns():
+    """The enumeration against eq. 11's operator run on sampled returns (rare-loss coin, k = 2.5, N = 3): X_k is the
+    selection mean - k (mean - min) over N fresh independent draws of X_(k-1), X_1 the coin. Its Monte-Carlo mean
+    has a standard error the test measures; the exact Q must lie within 4 of them at every step."""
+    mdp = MDPS["rare_loss_chain"]()
+    g = torch.Generator().manual_seed(0)
+
+    def sample(steps: int, n: int) -> torch.Tensor:
+        if steps == 1:
+            return torch.where(torch.rand(n, generator=g) < mdp.low_probability, -1.0, 1.0).double()
+        draws = torch.stack([sample(steps - 1, n) for _ in range(3)])
+        mean = draws.mean(0)
+        return mean - 2.5 * (mean - draws.min(0).values)
+
+    draws = [sample(k, 500_000) for k in range(1, mdp.horizon + 1)]
+    means = torch.stack([x.mean() for x in draws])
+    standard_errors = torch.stack([x.std() / x.numel() ** 0.5 for x in draws])
+    observation, action = mdp.grid()
+    steps = mdp._split(observation)[0]
+    scale = mdp.c * mdp.gamma ** (steps - 1).double()
+    sampled = mdp.q(observation, action).double() + (means[steps - 1] - (1 - 2 * mdp.low_probability)) * scale
+    exact = mdp.independent_selection_q(observation, action, num_critics=3, pessimism=2.5).double()
+    assert (exact - mdp.q(observation, action)).min() < -5  # far from Q^pi: the check below is not trivially met
+    assert ((exact - sampled).abs() <= 4 * standard_errors[steps - 1] * scale + 1e-4).all(), (exact - sampled).abs().max()

@@ -28,6 +28,8 @@ the figures ``benchmarks/policy_evaluation.py`` prints.
 """
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -292,6 +294,40 @@ class BimodalChain(KnownQMDP):
 
     def dq_da(self, observation, action):
         return -action
+
+    def independent_selection_q(self, observation: torch.Tensor, action: torch.Tensor, num_critics: int = 2,
+                                pessimism: float = 1.0) -> torch.Tensor:
+        """Q at the fixed point of eq. 11's operator when its ``num_critics`` target draws are independent.
+
+        Eq. 11 bootstraps from y = r + gamma (mean_i Z_i - k (mean_i Z_i - min_i Z_i)), one draw Z_i per target
+        critic (k = ``pessimism``; 1 is the paper's min). With every critic at the same law and independent draws,
+        the min of N draws of a law with a spread lies below the law's mean, so the operator's fixed point is not
+        Q^pi: a risk aversion written into the equation, which a critic that estimates exactly the value it is
+        trained on reproduces. Shared chain noise (identical critics then draw identical samples) or k = 0 leave
+        Q^pi as the fixed point. Exact here: the return from k steps to go under a = 0 afterwards is
+        -a^2 / 2 + gamma^(k-1) (m + u + c X_k), X_1 the coin (-1 with ``low_probability``, else +1) and X_k the law
+        of the selection over N independent draws of X_(k-1) (the selection commutes with x -> alpha + beta x,
+        beta > 0), enumerated over its atoms.
+        """
+        if isinstance(num_critics, bool) or not isinstance(num_critics, int) or num_critics < 1:
+            raise ValueError(f"num_critics must be an integer >= 1, got {num_critics!r}.")
+        if not 0 <= pessimism < math.inf:
+            raise ValueError(f"pessimism must be a finite number >= 0, got {pessimism!r}.")
+        law = {-1.0: self.low_probability, 1.0: 1 - self.low_probability}
+        means = [sum(x * p for x, p in law.items())]  # E[X_k], k = 1 .. H
+        for _ in range(self.horizon - 1):
+            selected: dict[float, float] = {}
+            for draws in itertools.product(law.items(), repeat=num_critics):
+                values = [x for x, _ in draws]
+                mean = sum(values) / num_critics
+                x = round(mean - pessimism * (mean - min(values)), 12)  # merges equal atoms of the next law
+                selected[x] = selected.get(x, 0.0) + math.prod(p for _, p in draws)
+            law = selected
+            means.append(sum(x * p for x, p in law.items()))
+        k, u = self._split(observation)
+        x_mean = torch.tensor(means, dtype=torch.float64)[k - 1]
+        q = -0.5 * action.double().square().sum(-1) + self.gamma ** (k - 1) * (self.m + u + self.c * x_mean)
+        return q.float()
 
 
 MDPS: dict[str, Callable[[], KnownQMDP]] = {
