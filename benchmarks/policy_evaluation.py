@@ -238,7 +238,9 @@ def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
                           f"mass {low:.2f} / {high:.2f} at the atoms, {between:.2f} between "
                           f"(>= {need[0]:.2f} / {need[1]:.2f}, <= {BETWEEN_MASS})")
             for variant, fixed in fixed_points.items():
-                if fixed and figures(results, mdp, variant, "relative_bias"):  # the variant's operator is not centred on Q^pi: is Q_est where its own equation puts it?
+                # independent draws: is Q_est where its own equation puts it (below Q^pi on a spread return, at Q^pi on a point)?
+                independent = VARIANTS[variant].get("loss", {}).get("coupling") == "independent"
+                if fixed is not None and (fixed or independent) and figures(results, mdp, variant, "relative_bias"):
                     bias = statistics.fmean(figures(results, mdp, variant, "relative_bias"))
                     check(f"|bias of {variant} against eq. 11's own fixed point| <= {RELATIVE_BIAS_DEFAULT:.0%}",
                           abs(bias - fixed) <= RELATIVE_BIAS_DEFAULT,

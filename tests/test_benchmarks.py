@@ -222,3 +222,11 @@ def test_report_checks_independent_draws_against_eq11s_own_fixed_point_not_q():
     history[-1]["independent"]["relative_bias"] = 0.0  # at Q^pi: 23.7% above where the equation puts it
     assert [c for c in benchmark.report(results, ["independent"])[1] if "own fixed point" in c][0].startswith(
         "[FAIL] bimodal_chain (final)")
+    # on a point-mass return eq. 11's fixed point is Q^pi itself: independent draws are checked against 0 there
+    point = [{**results[0], "mdp": "linear_quadratic"}]
+    assert [c for c in benchmark.report(point, ["independent"])[1] if "own fixed point" in c] == [
+        "[PASS] linear_quadratic (final): |bias of independent against eq. 11's own fixed point| <= 5%: "
+        "+0.00% of mean |Q|, the fixed point +0.00%: +0.00% from it",
+        "[FAIL] linear_quadratic (settled): |bias of independent against eq. 11's own fixed point| <= 5%: "
+        "-12.50% of mean |Q|, the fixed point +0.00%: -12.50% from it",  # the last quarter: -0.25, 0
+    ]
