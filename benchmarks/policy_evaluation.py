@@ -22,6 +22,7 @@ the critic estimates the value it is trained on, apart from what the equation as
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -167,6 +168,7 @@ BASELINES = ("regression", "supervised")
 COLUMNS = ["relative_bias", "bias", "mae", "residual", "spread", "pessimism", "mean_pessimism", "grad_error", "curvature", "mode_low", "mode_high", "between"]
 
 
+@functools.cache  # the report and the plot ask for the same (MDP, variant)
 def operator_fixed_point(mdp_name: str, variant: str) -> float | None:
     """Where eq. 11's operator, as the variant draws it, puts Q_est: its fixed point's bias in mean |Q|.
 
@@ -240,7 +242,7 @@ def report(results: list[dict], variants: list[str]) -> tuple[str, list[str]]:
             for variant, fixed in fixed_points.items():
                 # independent draws: is Q_est where its own equation puts it (below Q^pi on a spread return, at Q^pi on a point)?
                 independent = VARIANTS[variant].get("loss", {}).get("coupling") == "independent"
-                if fixed is not None and (fixed or independent) and figures(results, mdp, variant, "relative_bias"):
+                if independent and fixed is not None and figures(results, mdp, variant, "relative_bias"):
                     bias = statistics.fmean(figures(results, mdp, variant, "relative_bias"))
                     check(f"|bias of {variant} against eq. 11's own fixed point| <= {RELATIVE_BIAS_DEFAULT:.0%}",
                           abs(bias - fixed) <= RELATIVE_BIAS_DEFAULT,

@@ -324,10 +324,9 @@ class BimodalChain(KnownQMDP):
                 selected[x] = selected.get(x, 0.0) + math.prod(p for _, p in draws)
             law = selected
             means.append(sum(x * p for x, p in law.items()))
-        k, u = self._split(observation)
-        x_mean = torch.tensor(means, dtype=torch.float64)[k - 1]
-        q = -0.5 * action.double().square().sum(-1) + self.gamma ** (k - 1) * (self.m + u + self.c * x_mean)
-        return q.float()
+        low, high = self.return_atoms(observation, action).double().unbind(-1)  # the coin's -1 and +1, mapped
+        x_mean = torch.tensor(means, dtype=torch.float64)[self._split(observation)[0] - 1]
+        return ((low + high) / 2 + (high - low) / 2 * x_mean).float()
 
 
 MDPS: dict[str, Callable[[], KnownQMDP]] = {
