@@ -15,7 +15,8 @@ width), the min-of-samples pessimism E[min] - E[mean] of the targets (and of the
 chain, the mass at each of the two true return atoms. At the end, every figure is checked against the targets of
 issue #10 (the thresholds below ``VARIANTS``). A variant whose operator is not centred on Q^pi (eq. 11 read literally, one
 independent draw per target critic, on a stochastic return: the min of iid samples lies below their law's mean) is
-also checked against that operator's own fixed point, exact on the coin chains (``operator_fixed_point``): whether
+also checked against that operator's own fixed point (``operator_fixed_point``: exact on the coin chains, up to a
+Monte-Carlo error of ~0.1% on the self-loop chains): whether
 the critic estimates the value it is trained on, apart from what the equation asks of it. Results go to ``<out>/results.json`` (a finished (MDP, seed) is not run again),
 ``<out>/report.md`` and ``<out>/*.png``.
 """
@@ -173,10 +174,11 @@ def operator_fixed_point(mdp_name: str, variant: str) -> float | None:
     """Where eq. 11's operator, as the variant draws it, puts Q_est: its fixed point's bias in mean |Q|.
 
     0 for shared chain noise or ``selection="mean"`` (identical critics then bootstrap from their common law, whose
-    fixed point is Q^pi); on the coin chains with independent draws, the exact fixed point of the min of independent
-    samples (``BimodalChain.independent_selection_q``), below Q^pi by the equation's own risk aversion. None where it
-    is not known: an MDP with a spread return other than the coin chains', or a variant whose target or loss
-    differs from eq. 10-11 in more than the draws' coupling and the pessimism k.
+    fixed point is Q^pi); with independent draws, the fixed point of the min of independent samples, below Q^pi by
+    the equation's own risk aversion: exact on the coin chains (``BimodalChain.independent_selection_q``), by
+    population dynamics on the self-loop chains (``SelfLoopChain.independent_selection_q``, the Gaussian policy's
+    spread). None where it is not known: the linear-quadratic MDP under a Gaussian policy, or a variant whose target
+    or loss differs from eq. 10-11 in more than the draws' coupling and the pessimism k.
     """
     from torchrl_vdrl.known_q import MDPS
 

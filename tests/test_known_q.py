@@ -171,6 +171,57 @@ def test_eq11_fixed_point_with_independent_draws_is_the_coin_chains_risk_averse_
         mdp.independent_selection_q(observation, action, pessimism=-1)
 
 
+def test_eq11_fixed_point_on_the_self_loop_chain_matches_the_operator_applied_to_sampled_returns():
+    """The population dynamics against eq. 11's operator run on sampled returns, as a tree: a draw of the selection
+    S_m made at state m is r(m, a') + gamma sel(N fresh draws of S_(m + 1)), 12 levels deep (gamma^12 of the rest
+    left at Q^pi: 1e-4 here), N = 2, k = 1.5, a short chain with a wide policy. Its Monte-Carlo mean has a standard
+    error the test measures; the fixed point must lie within 4 of them, and 20 of them below Q^pi."""
+    mdp = SelfLoopChain(num_states=4, gamma=0.5, policy_std=0.8)
+    g = torch.Generator().manual_seed(0)
+    n, depth, pessimism = 2_000, 12, 1.5
+
+    def reward(state: int, shape: tuple[int, ...]) -> torch.Tensor:
+        a = mdp.policy_std * torch.randn(*shape, generator=g, dtype=torch.float64)
+        return (state + 1) / mdp.n - 0.5 * a.square()
+
+    means, errors = {}, {}
+    for root in range(1, mdp.n):  # the states a transition bootstraps from
+        states = [min(root + level, mdp.n - 1) for level in range(depth + 1)]
+        draws = reward(states[-1], (2**depth, n)) + mdp.gamma * mdp.values[min(states[-1] + 1, mdp.n - 1)]
+        for level in range(depth - 1, -1, -1):
+            pairs = draws.view(2**level, 2, n)
+            mean = pairs.mean(1)
+            draws = reward(states[level], (2**level, n)) + mdp.gamma * (mean - pessimism * (mean - pairs.min(1).values))
+        means[root], errors[root] = draws.mean(), draws.std() / n**0.5
+    observation, action = mdp.grid()
+    following = (mdp._index(observation) + 1).clamp_max(mdp.n - 1).tolist()
+    q = mdp.q(observation, action).double()
+    sampled = q - mdp.gamma * torch.stack([mdp.values[m] - means[m] for m in following])
+    tolerance = 4 * mdp.gamma * torch.stack([errors[m] for m in following])
+    exact = mdp.independent_selection_q(observation, action, num_critics=2, pessimism=pessimism).double()
+    assert ((exact - sampled).abs() <= tolerance).all(), (exact - sampled).abs().max()
+    assert ((q - exact) > 5 * tolerance).all()  # far from Q^pi: the check above is not trivially met
+
+
+def test_eq11_fixed_point_on_the_self_loop_chain_is_below_q_pi_by_the_policys_spread():
+    """Under the benchmark's Gaussian policy (std 0.5) the min of two draws takes p off every target and the loop
+    compounds it: the fixed point a third of mean |Q| below Q^pi, the same within 0.5% from seed to seed. A
+    deterministic policy (a point return), one draw, or k = 0 leave Q^pi."""
+    mdp = MDPS["self_loop_chain_noisy_policy"]()
+    observation, action = mdp.grid()
+    q = mdp.q(observation, action)
+    biases = [((mdp.independent_selection_q(observation, action, seed=seed) - q).mean() / q.abs().mean()).item()
+              for seed in (0, 1)]
+    assert -0.35 < biases[0] < -0.30 and abs(biases[0] - biases[1]) < 0.005, biases
+    for kwargs in ({"num_critics": 1}, {"pessimism": 0.0}):
+        torch.testing.assert_close(mdp.independent_selection_q(observation, action, particles=1024, **kwargs), q)
+    point = MDPS["self_loop_chain"]()
+    torch.testing.assert_close(point.independent_selection_q(observation, action, particles=1024),
+                               point.q(observation, action))
+    with pytest.raises(ValueError, match="num_critics must be an integer >= 1, got 0"):
+        mdp.independent_selection_q(observation, action, num_critics=0)
+
+
 def test_eq11_fixed_point_matches_the_operator_applied_to_sampled_returns():
     """The enumeration against eq. 11's operator run on sampled returns (rare-loss coin, k = 2.5, N = 3): X_k is the
     selection mean - k (mean - min) over N fresh independent draws of X_(k-1), X_1 the coin. Its Monte-Carlo mean

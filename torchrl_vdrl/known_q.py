@@ -186,6 +186,13 @@ class LinearQuadraticMDP(KnownQMDP):
         return (-2 * self.rho * a - self.gamma * grad_next @ self.B).float()
 
 
+def _check_selection(num_critics: int, pessimism: float) -> None:
+    if isinstance(num_critics, bool) or not isinstance(num_critics, int) or num_critics < 1:
+        raise ValueError(f"num_critics must be an integer >= 1, got {num_critics!r}.")
+    if not 0 <= pessimism < math.inf:
+        raise ValueError(f"pessimism must be a finite number >= 0, got {pessimism!r}.")
+
+
 class SelfLoopChain(KnownQMDP):
     """States 0..n-1 at positions i / (n - 1); every state steps to the next, the last loops on itself.
 
@@ -230,6 +237,38 @@ class SelfLoopChain(KnownQMDP):
 
     def dq_da(self, observation, action):
         return -action
+
+    def independent_selection_q(self, observation: torch.Tensor, action: torch.Tensor, num_critics: int = 2,
+                                pessimism: float = 1.0, particles: int = 2**16, seed: int = 0) -> torch.Tensor:
+        """Q at the fixed point of eq. 11's operator when its ``num_critics`` target draws are independent.
+
+        As :meth:`BimodalChain.independent_selection_q`, for the spread a Gaussian policy gives the return (the
+        future actions' costs). The target from state i bootstraps from the selection sel = mean_j Z_j - k (mean_j
+        Z_j - min_j Z_j) over N independent draws Z_j(i + 1, a'), one a' ~ pi for all; each draw is r(i + 1, a') +
+        gamma S_(i + 2), with S_m the selection made at state m, so S_m = r(m, a') + gamma sel(N iid copies of
+        S_(m + 1)). The random part of r, -a'^2 / 2, is the same in every state, so every S_m has the same law up to a
+        shift, the fixed point C of C = (r - E r) + gamma sel(C) up to one, and since sel commutes with shifts it takes
+        the same p = E C - E sel(C) off every target. E S_m lies D below V(m), D = gamma (D + p) (the same at every
+        state: every future runs into the loop), so Q(i, a) = Q^pi(i, a) - gamma^2 p / (1 - gamma). C comes from
+        population dynamics (the map applied to ``particles`` draws, each used once per draw slot, 400 times; p
+        averaged over the last 200: over the first 50 it runs 8% low while the shape settles, later means over 50
+        iterations scatter by a few percent around it), so the result is exact up to its Monte-Carlo error: p's
+        standard deviation between seeds is 0.4% of p with the defaults. Q^pi under a deterministic policy or k = 0.
+        """
+        _check_selection(num_critics, pessimism)
+        generator = torch.Generator().manual_seed(seed)
+        quantiles = (torch.arange(particles, dtype=torch.float64) + 0.5) / particles
+        cost = 0.5 * (self.policy_std * math.sqrt(2) * torch.erfinv(2 * quantiles - 1)).square()  # a'^2 / 2, exact
+        centred_reward = cost.mean() - cost
+        law, taken = torch.zeros(particles, dtype=torch.float64), []  # C up to a shift (settling at -gamma p / (1 - gamma))
+        for _ in range(400):
+            draws = torch.stack([law[torch.randperm(particles, generator=generator)] for _ in range(num_critics)])
+            mean = draws.mean(0)
+            selected = mean - pessimism * (mean - draws.min(0).values)
+            taken.append(law.mean() - selected.mean())
+            law = centred_reward[torch.randperm(particles, generator=generator)] + self.gamma * selected
+        p = torch.stack(taken[200:]).mean()
+        return (self.q(observation, action).double() - self.gamma**2 * p / (1 - self.gamma)).float()
 
 
 class BimodalChain(KnownQMDP):
@@ -309,10 +348,7 @@ class BimodalChain(KnownQMDP):
         of the selection over N independent draws of X_(k-1) (the selection commutes with x -> alpha + beta x,
         beta > 0), enumerated over its atoms.
         """
-        if isinstance(num_critics, bool) or not isinstance(num_critics, int) or num_critics < 1:
-            raise ValueError(f"num_critics must be an integer >= 1, got {num_critics!r}.")
-        if not 0 <= pessimism < math.inf:
-            raise ValueError(f"pessimism must be a finite number >= 0, got {pessimism!r}.")
+        _check_selection(num_critics, pessimism)
         law = {-1.0: self.low_probability, 1.0: 1 - self.low_probability}
         means = [sum(x * p for x, p in law.items())]  # E[X_k], k = 1 .. H
         for _ in range(self.horizon - 1):
