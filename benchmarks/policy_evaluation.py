@@ -99,6 +99,8 @@ VARIANTS = {
     "anchored_expected": {"critic": {"location_regression": 1.0}, "loss": {"location_target": "expected"}},  # w = 1, eq. 10 on m
     "detached": {"critic": {"location_regression": 1.0, "detach_location": True}},  # m regressed on eq. 11's sample alone
     "beta_variance": {"critic": {"reverse_variance": "beta"}},  # reverse steps with sigma_t^2 = beta_t, not beta-tilde_t
+    # eq. 11 read literally on the wider sampler: does a critic that keeps more of the return's width head for its fixed point?
+    "independent_beta": {"critic": {"reverse_variance": "beta"}, "loss": {"coupling": "independent"}},
     "expected_beta": {"critic": {"location_regression": 1.0, "detach_location": True, "reverse_variance": "beta"},
                       "loss": {"location_target": "expected"}},
     # sigma_t^2 = beta-tilde_t + coef1_t^2 Var[x_0 | x_t], the variance a second denoiser output learns (Bao et al., 2022)
@@ -178,13 +180,15 @@ def operator_fixed_point(mdp_name: str, variant: str) -> float | None:
     the equation's own risk aversion: exact on the coin chains (``BimodalChain.independent_selection_q``), by
     population dynamics on the self-loop chains (``SelfLoopChain.independent_selection_q``, the Gaussian policy's
     spread). None where it is not known: the linear-quadratic MDP under a Gaussian policy, or a variant whose target
-    or loss differs from eq. 10-11 in more than the draws' coupling and the pessimism k.
+    or loss differs from eq. 10-11 in more than the draws' coupling and the pessimism k. The sampler's settings
+    (reverse variance, steps, beta clip) change how the critic draws its law, not the operator, so they keep it.
     """
     from torchrl_vdrl.known_q import MDPS
 
     config = VARIANTS[variant]
     loss = config.get("loss", {})
-    if set(config) - {"loss", "denoiser"} or set(loss) - {"coupling", "pessimism", "selection"}:
+    if (set(config) - {"loss", "denoiser", "critic"} or set(loss) - {"coupling", "pessimism", "selection"}
+            or set(config.get("critic", {})) - {"reverse_variance", "steps", "max_beta"}):
         return None
     selection, pessimism = loss.get("selection", "min"), loss.get("pessimism", 1.0)
     if selection not in ("min", "mean"):

@@ -206,6 +206,9 @@ def test_report_checks_independent_draws_against_eq11s_own_fixed_point_not_q():
     assert benchmark.operator_fixed_point("self_loop_chain", "independent") == 0.0  # computed: nothing to select
     loop = benchmark.operator_fixed_point("self_loop_chain_noisy_policy", "independent")
     assert loop == pytest.approx(-0.329, abs=3e-3)  # the policy's spread, selected at every step of the loop
+    assert benchmark.operator_fixed_point("self_loop_chain_noisy_policy", "independent_beta") == loop  # the sampler's
+    assert benchmark.operator_fixed_point("self_loop_chain_noisy_policy", "beta_variance") == 0.0  # shared noise
+    assert benchmark.operator_fixed_point("bimodal_chain", "anchored") is None  # eq. 10 with a regression term
     coin = benchmark.operator_fixed_point("bimodal_chain", "independent")
     assert coin == pytest.approx(-0.237, abs=1e-3)  # (0 - 0.99 - 1.715) / 3 of a mean |Q| of 3.80
     assert benchmark.operator_fixed_point("bimodal_chain", "pessimism4") == 0.0  # k scales shared draws' disagreement
